@@ -6,7 +6,8 @@ Built on :mod:`gridopt`'s measurement model; never imports :mod:`fedrl`.
 * :class:`DCStateEstimator`, :class:`ACStateEstimator` — WLS; :func:`chi2_test`,
   :func:`largest_normalized_residual` — bad-data tests.
 * :class:`KalmanTracker` — filterpy Kalman filter and its innovation test.
-* :class:`SparseAttack`, :class:`StealthyAttack`, :class:`BurstProcess`, :class:`Knowledge`.
+* :class:`SparseAttack`, :class:`StealthyAttack`, :class:`LoadLevelAttack`,
+  :class:`BurstProcess`, :class:`Knowledge`.
 * :class:`MultiStatDetector` — the paper's four-statistic vote (+ chi-squared and Kalman).
 * :func:`detection_metrics` — recall, burst recall, precision, FPR, F1, ``eta_q``.
 * :func:`run_audit` — the residual audit (principal angles, ncx2, Monte Carlo).
@@ -17,6 +18,7 @@ from detection.attacks import (
                                BurstState,
                                ConfigHistory,
                                Knowledge,
+                               LoadLevelAttack,
                                SparseAttack,
                                StealthyAttack,
 )
@@ -38,7 +40,8 @@ from detection.metrics import detection_metrics
 __all__ = ["ACStateEstimator", "BurstProcess", "BurstState", "CalibrationError",
            "ConfigHistory", "DCStateEstimator", "DetectionError", "DetectorConfig",
            "DetectorOutput", "Estimate", "KalmanStep", "KalmanTracker", "Knowledge",
-           "MeasurementError", "Meter", "MultiStatDetector", "SparseAttack", "StealthyAttack",
+           "LoadLevelAttack", "MeasurementError", "Meter", "MultiStatDetector", "SparseAttack",
+           "StealthyAttack",
            "UnobservableError", "chi2_test", "chi2_threshold", "detection_metrics",
            "detection_probability", "largest_normalized_residual", "principal_angles_deg",
            "run_audit"]

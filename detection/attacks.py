@@ -7,6 +7,12 @@
   topology, the configuration ``K`` steps ago, or the exact current one. With exact knowledge
   the attack is invisible to any residual test; moving-target defence is what breaks it.
   ``targets`` restricts ``a`` (or ``dx``) to chosen buses' states.
+* :class:`LoadLevelAttack` — the environment's stealthy attack, with a target: it makes the
+  operator believe every load is a fraction ``gamma`` higher (or lower) than it is, and its
+  tie exchange ``tie_mw`` larger, so that the operator mis-schedules its import (see the
+  class docstring for the sizing rule and its sources). The measurement change is the
+  DC-consistent ``c = H_att a`` of that injection pattern (:class:`gridopt.mtd.
+  InjectionResponse`), so it is invisible to a residual test that uses ``H_att``.
 * :class:`BurstProcess` — a burst starts with probability ``p_atk`` when none is active and
   lasts ``U{L_min..L_max}`` steps; the attack vector is redrawn every step of the burst.
 
@@ -21,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gridopt import ACMeasurementModel
+from gridopt.mtd import InjectionResponse
 
 
 @dataclass(frozen=True)
@@ -156,6 +163,101 @@ class StealthyAttack:
                 - model_att.h(model_att.voltage_from_state(x, va_ref)))
 
 
+@dataclass(frozen=True)
+class LoadLevelAttack:
+    """A stealthy attack with a target: the operator's picture of its loads and tie exchange.
+
+    During a burst the attacker, who holds the microgrid's meters and its tie-schedule
+    channel, makes the state estimator see every load a fraction ``gamma`` higher (``sign``
+    +1) or lower (-1) than it is and the tie export ``tie_mw`` larger, each balanced by a
+    phantom change of the import at the grid connection (the reference bus), so that the
+    picture is a physically consistent one under the attacker's model: ``c = H_att a`` with
+    ``B_att a = dp`` (:class:`gridopt.mtd.InjectionResponse`). The operator then schedules
+    its next import for loads that are not there (and its present one for a tie flow that is
+    not there), and pays the difference at the imbalance price.
+
+    Sizing. ``gamma`` is bounded by ``tau`` of the current load, the load-redistribution
+    attack's bound ``|dD| <= tau D`` (Yuan, Li & Ren 2011, "Modeling load redistribution
+    attacks in power systems", IEEE Trans. Smart Grid). The attacked picture stays inside the
+    natural variation the defender's detectors were calibrated on, as a data-driven attacker
+    that has profiled historical measurements keeps it (Kim, Tong & Thomas 2015, "Subspace
+    methods for data attack on state estimation", IEEE Trans. Signal Process.): the shift is
+    along the daily load-level direction, which dominates that variation, and towards the
+    day's mean (``sign = -sign(load level - mean level)``: a lighter picture at the peak, a
+    heavier one at night, and clipped so that the believed load level stays inside the day's
+    range of levels, shrunk by ``envelope`` of that range at each end); and it ramps up over the
+    first ``ramp`` steps of a burst and down over its last ``ramp`` steps,
+    ``gamma_j = tau * min(1, (j + 1) / ramp, (L - j) / ramp)``, so that the mis-dispatch the
+    attack causes never shows as a jump the model-free detectors could see (the operator
+    always finds the state it planned for, one step late). The tie falsification is ``tie_mw
+    = sign * U(tie_fraction) * capacity`` (one tie's capacity: a net exchange the MG sees in
+    normal operation, so the masked boundary meters stay inside their natural range) for the
+    whole burst, and stops when the microgrid islands (no schedule is exchanged over an open
+    breaker).
+    """
+
+    tau: float = 0.15
+    ramp: int = 3
+    sign_rule: str = "toward_mean"         # or "random"
+    tie_fraction: tuple[float, float] = (0.5, 1.0)
+    envelope: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.tau < 1.0:
+            raise ValueError(f"tau must be in [0, 1), got {self.tau}")
+        if self.ramp < 1:
+            raise ValueError(f"ramp must be >= 1, got {self.ramp}")
+        if self.sign_rule not in ("toward_mean", "random"):
+            raise ValueError("sign_rule must be 'toward_mean' or 'random'")
+        lo, hi = self.tie_fraction
+        if not 0.0 <= lo <= hi:
+            raise ValueError(f"tie_fraction must satisfy 0 <= low <= high, got "
+                             f"{self.tie_fraction}")
+
+    def gamma(self, burst: BurstState) -> float:
+        """The fraction of ``tau`` applied at this step of the burst (0 outside bursts)."""
+        if not burst.active:
+            return 0.0
+        j, length, r = burst.step_in_burst, max(burst.length, 1), self.ramp
+        return self.tau * min(1.0, (j + 1) / r, (length - j) / r)
+
+    def within(self, gamma: float, level: float, low: float, high: float) -> float:
+        """``gamma`` clipped so that the believed level ``(1 + gamma) level`` stays inside
+        ``[low, high]`` shrunk by ``envelope`` of its width (never reversing its sign)."""
+        if level <= 0 or gamma == 0:
+            return gamma
+        pad = self.envelope * (high - low)
+        lo, hi = low + pad, high - pad
+        if gamma > 0:
+            return float(min(gamma, max(hi / level - 1.0, 0.0)))
+        return float(max(gamma, min(lo / level - 1.0, 0.0)))
+
+    def draw_sign(self, level: float, mean_level: float, rng: np.random.Generator) -> float:
+        """The direction of a new burst: towards the day's mean load level (or at random)."""
+        if self.sign_rule == "random" or level == mean_level:
+            return float(rng.choice((-1.0, 1.0)))
+        return -1.0 if level > mean_level else 1.0
+
+    def draw_tie(self, capacity_mw: float, rng: np.random.Generator) -> float:
+        """The tie falsification's size (MW) for a new burst."""
+        return float(rng.uniform(*self.tie_fraction) * capacity_mw)
+
+    @staticmethod
+    def injection_change(loads_pu: np.ndarray, gamma: float, boundary: int | None,
+                         tie_pu: float) -> np.ndarray:
+        """``dp`` (p.u. per bus): loads ``gamma`` higher and ``tie_pu`` more export."""
+        dp = -gamma * np.maximum(np.asarray(loads_pu, float), 0.0)
+        if boundary is not None:
+            dp[boundary] -= tie_pu
+        return dp
+
+    @staticmethod
+    def vector(response: InjectionResponse, dp: np.ndarray,
+               x_att: np.ndarray | None) -> np.ndarray:
+        """``c = H_att a`` for the injection change ``dp`` under the attacker's reactances."""
+        return response.vector(dp, x_att)
+
+
 @dataclass
 class BurstState:
     """The attack state of one step."""
@@ -164,6 +266,7 @@ class BurstState:
     kind: str | None           # "sparse" / "stealthy" while active
     burst_id: int              # -1 when inactive
     step_in_burst: int         # 0-based position inside the burst
+    length: int = 0            # the burst's duration in steps (0 when inactive)
 
 
 class BurstProcess:
@@ -189,25 +292,28 @@ class BurstProcess:
 
     def reset(self) -> None:
         self._remaining, self._kind, self._id, self._pos = 0, None, -1, 0
+        self._length = 0
         self._next_id = 0
 
     def step(self, rng: np.random.Generator) -> BurstState:
         if self._remaining == 0 and rng.random() < self.p_atk:
             self._remaining = int(rng.integers(self.l_min, self.l_max + 1))
+            self._length = self._remaining
             self._kind = self.kinds[int(rng.choice(len(self.kinds), p=self.weights))]
             self._id, self._pos = self._next_id, 0
             self._next_id += 1
         if self._remaining == 0:
             return BurstState(False, None, -1, 0)
-        state = BurstState(True, self._kind, self._id, self._pos)
+        state = BurstState(True, self._kind, self._id, self._pos, self._length)
         self._remaining -= 1
         self._pos += 1
         return state
 
     def state_dict(self) -> dict:
         return {"remaining": self._remaining, "kind": self._kind, "id": self._id,
-                "pos": self._pos, "next_id": self._next_id}
+                "pos": self._pos, "next_id": self._next_id, "length": self._length}
 
     def load_state_dict(self, d: dict) -> None:
         self._remaining, self._kind, self._id = d["remaining"], d["kind"], d["id"]
         self._pos, self._next_id = d["pos"], d["next_id"]
+        self._length = d.get("length", self._pos + self._remaining)

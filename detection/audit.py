@@ -17,6 +17,14 @@ reports
 Knowledge ``lag:K`` needs the configurations before the current one: the audit draws them as a
 seeded MTD schedule on the same D-FACTS lines, each step's change uniform in
 ``[-|dx_l|, |dx_l|]`` (the current step is the given perturbation).
+
+Attacks: ``sparse`` and ``stealthy`` (random angle shifts ``a`` on the attacker's model) as in
+:mod:`detection.attacks`, and ``load`` (DC only): the environment's load-level attack
+(:class:`~detection.attacks.LoadLevelAttack`) at a given ``tau`` — every load ``tau`` higher
+(negative: lower) and ``tie_mw`` more export at ``tie_bus``, balanced at the reference bus, on
+the attacker's model: a deterministic vector, so the theory is one ncx2 evaluation.
+Meters: one ``sigma`` for every channel, or (DC) ``accuracy`` of each channel's nominal reading
+with a ``floor``, as the environment's meters.
 """
 
 from __future__ import annotations
@@ -30,7 +38,8 @@ from scipy.stats import chi2, ncx2
 from detection.attacks import ConfigHistory, Knowledge, SparseAttack, StealthyAttack
 from detection.estimation import ACStateEstimator, DCStateEstimator, chi2_threshold
 from detection.meter import Meter
-from gridopt import ACMeasurementModel, ACPowerFlow, Case, Network, run_dc_pf
+from gridopt import ACMeasurementModel, ACPowerFlow, Case, Network, idx, run_dc_pf
+from gridopt.mtd import InjectionResponse, reading_sigma
 
 ZERO_ANGLE_DEG = 1e-6
 
@@ -71,14 +80,20 @@ def _history(net: Network, dfacts: Mapping[int, float], knowledge: Knowledge,
 def run_audit(case: Case, *, dfacts: Mapping[int, float] | None = None,
               attack: str = "stealthy", knowledge: str | Knowledge = "base",
               model: str = "dc", alpha: float = 0.01, trials: int = 2000, seed: int = 0,
-              sigma: float | None = None, scale: float = 0.02, rho: float = 0.1,
-              targets: list[int] | None = None) -> dict:
+              sigma: float | np.ndarray | None = None, scale: float = 0.02,
+              rho: float = 0.1, targets: list[int] | None = None, tau: float = 0.1,
+              tie_bus: int | None = None, tie_mw: float = 0.0,
+              accuracy: float | None = None, floor: float = 0.002) -> dict:
     """Run the audit; ``dfacts`` maps 0-based case branch rows to ``dx / x0``.
 
     Returns a JSON-ready dict (see the README for its keys).
     """
-    if attack not in ("none", "sparse", "stealthy"):
-        raise ValueError(f"attack must be none, sparse or stealthy, got {attack!r}")
+    if attack not in ("none", "sparse", "stealthy", "load"):
+        raise ValueError(f"attack must be none, sparse, stealthy or load, got {attack!r}")
+    if attack == "load" and model != "dc":
+        raise ValueError("the load attack is defined on the DC model")
+    if accuracy is not None and (model != "dc" or sigma is not None):  # noqa: SIM102
+        raise ValueError("accuracy sets DC meters' sigma: not with model ac or sigma")
     if trials < 1:
         raise ValueError("trials must be >= 1")
     know = knowledge if isinstance(knowledge, Knowledge) else Knowledge.parse(knowledge)
@@ -88,6 +103,9 @@ def run_audit(case: Case, *, dfacts: Mapping[int, float] | None = None,
     hist = _history(net, dfacts, know, rng)
     x_def, x_att = hist.current, know.reactances(hist)
     default_sigma = 0.01 if model == "dc" else None
+    if accuracy is not None:
+        from gridopt import MeasurementSet
+        sigma = reading_sigma(net, MeasurementSet.dc_default(net), accuracy, floor)
     meter = Meter(net, model=model, sigma=default_sigma if sigma is None else sigma, x=x_def)
     target_idx = None
     if targets:
@@ -113,6 +131,12 @@ def run_audit(case: Case, *, dfacts: Mapping[int, float] | None = None,
         H_def = meter.model.jacobian(v).toarray()
         H_att = att_model.jacobian(v).toarray()
         x_true = meter.model.state_from_voltage(v)
+    if attack == "load":
+        pd = case.bus[:, idx.PD] / case.base_mva
+        dp = -tau * np.maximum(pd, 0.0)
+        if tie_bus is not None:
+            dp[case.bus_index([tie_bus])[0]] -= tie_mw / case.base_mva
+        load_c = InjectionResponse(meter.model).vector(dp, x_att)
     Hd_w, Ha_w = H_def * w[:, None], H_att * w[:, None]
     basis = sla.orth(Hd_w)
     angles = principal_angles_deg(Ha_w, Hd_w)
@@ -126,6 +150,8 @@ def run_audit(case: Case, *, dfacts: Mapping[int, float] | None = None,
             c = np.zeros(meter.m)
         elif attack == "sparse":
             c = sparse.vector(z_true, meter.sigma, rng)
+        elif attack == "load":
+            c = load_c
         elif model == "dc":
             c = stealthy.dc_vector(H_att, meter.model.nonref, net.n_bus, rng)
         else:
@@ -164,6 +190,8 @@ def run_audit(case: Case, *, dfacts: Mapping[int, float] | None = None,
                        "detection_probability": float(detection_probability(worst_lam, dof,
                                                                             thr))},
         "mean_J": float(J.mean()), "trials": trials, "seed": seed,
+        "sigma": {"min": float(meter.sigma.min()), "max": float(meter.sigma.max()),
+                  "accuracy": accuracy},
         "estimator_converged": converged,
     }
     if attack == "none":

@@ -17,11 +17,16 @@ buffer, default the 99th):
 ``kalman``       the Kalman filter's NIS (supplied by the caller).
 
 The flag is ``votes >= tau_vote`` over the configured subset (default the paper's four, 2 of
-4). The continuous score ``eta`` in [0, 1] is a *soft vote*: each test ``i`` fires with
-probability ``f_i = sigmoid(c * (log s_i - log thr_i) / (log thr_i - log med_i))``, ``c`` set so
-that ``f_i = 0.01`` at the calibration median and ``0.5`` at the threshold, and
-``eta = P(at least tau_vote of the independent soft fires)`` (a Poisson-binomial tail). It is
-~0 on typical clean data, 0.5 where the vote is on the edge and ~1 under a clear attack.
+4), or any vote of a ``solo`` test: a test that raises the alarm on its own, as a classical
+bad-data detector does in an EMS (the environment makes the chi-squared residual test solo:
+it is the test moving-target defence acts through, and a stealthy attack stays below every
+other test, so a vote of two would never count what MTD exposes). The continuous score
+``eta`` in [0, 1] is a *soft vote*: each test ``i`` fires with probability
+``f_i = sigmoid(c * (log s_i - log thr_i) / (log thr_i - log med_i))``, ``c`` set so that
+``f_i = 0.01`` at the calibration median and ``0.5`` at the threshold, and
+``eta = P(a solo test fires or at least tau_vote of the others do)`` with independent soft
+fires (a Poisson-binomial tail). It is ~0 on typical clean data, 0.5 where the vote is on the
+edge and ~1 under a clear attack.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ class DetectorConfig:
 
     tests: tuple[str, ...] = PAPER_TESTS
     tau_vote: int = 2
+    solo: tuple[str, ...] = ()           # tests whose vote alone raises the flag
     percentile: float = 99.0
     beta: float = 0.02
     sigma_min: float = 1e-3
@@ -57,11 +63,16 @@ class DetectorConfig:
 
     def __post_init__(self) -> None:
         self.tests = tuple(self.tests)
+        self.solo = tuple(self.solo)
         unknown = set(self.tests) - set(ALL_TESTS)
         if unknown:
             raise ValueError(f"unknown tests {sorted(unknown)}; known: {', '.join(ALL_TESTS)}")
-        if not 1 <= self.tau_vote <= len(self.tests):
-            raise ValueError(f"tau_vote must be in [1, {len(self.tests)}]")
+        if set(self.solo) - set(self.tests):
+            raise ValueError(f"solo tests {sorted(set(self.solo) - set(self.tests))} are not "
+                             "among the configured tests")
+        voting = len(self.tests) - len(self.solo)
+        if voting and not 1 <= self.tau_vote <= voting:
+            raise ValueError(f"tau_vote must be in [1, {voting}] (the tests that vote)")
         if not 50.0 <= self.percentile < 100.0:
             raise ValueError("percentile must be in [50, 100)")
 
@@ -252,24 +263,33 @@ class MultiStatDetector:
         cfg = self.config
         votes = {t: bool(stats[t] > self.thresholds[t]) for t in cfg.tests}
         n = sum(votes.values())
-        return DetectorOutput(flag=n >= cfg.tau_vote, votes=votes, stats=stats,
+        voting = sum(v for t, v in votes.items() if t not in cfg.solo)
+        has_voters = len(cfg.tests) > len(cfg.solo)
+        flag = any(votes[t] for t in cfg.solo) or (has_voters and voting >= cfg.tau_vote)
+        return DetectorOutput(flag=bool(flag), votes=votes, stats=stats,
                               score=self.score(stats), n_votes=n)
 
     def score(self, stats: dict[str, float]) -> float:
         """The soft-vote score ``eta`` in [0, 1] (see the module docstring)."""
-        probs = []
-        for t in self.config.tests:
+        cfg = self.config
+        probs, quiet_solo = [], 1.0
+        for t in cfg.tests:
             thr, med = self.thresholds[t], self.medians[t]
             s = max(stats[t], 1e-300)
             width = np.log(thr / med) if thr > med > 0 else 1.0
-            probs.append(float(expit(_LOGIT_001 * (np.log(s) - np.log(thr)) / width)))
-        # Poisson-binomial: P(N >= tau) by dynamic programming over the tests
+            p = float(expit(_LOGIT_001 * (np.log(s) - np.log(thr)) / width))
+            if t in cfg.solo:
+                quiet_solo *= 1.0 - p
+            else:
+                probs.append(p)
+        # Poisson-binomial: P(N >= tau) by dynamic programming over the voting tests
         dist = np.zeros(len(probs) + 1)
         dist[0] = 1.0
         for p in probs:
             dist[1:] = dist[1:] * (1 - p) + dist[:-1] * p
             dist[0] *= 1 - p
-        return float(np.clip(dist[self.config.tau_vote:].sum(), 0.0, 1.0))
+        vote = float(dist[cfg.tau_vote:].sum()) if probs else 0.0
+        return float(np.clip(1.0 - quiet_solo * (1.0 - vote), 0.0, 1.0))
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:
@@ -288,6 +308,7 @@ class MultiStatDetector:
     def from_state_dict(cls, d: dict) -> MultiStatDetector:
         cfg = dict(d["config"])
         cfg["tests"] = tuple(cfg["tests"])
+        cfg["solo"] = tuple(cfg.get("solo", ()))
         cfg["ae_hidden"] = tuple(cfg["ae_hidden"])
         det = cls(int(d["m"]), DetectorConfig(**cfg))
         det.mu, det.scale = np.array(d["mu"]), np.array(d["scale"])

@@ -167,6 +167,15 @@ class DCStateEstimator:
         return Estimate(state=state, residual=r, J=float(np.sum((r * self.w) ** 2)),
                         dof=self.dof, theta=theta)
 
+    def residual_rise(self, c: np.ndarray) -> float:
+        """``lambda = ||W^1/2 (I - H K) c||^2``: what a measurement change ``c`` adds to the
+        noise-free residual, the non-centrality of ``J`` under the attack (exact: the
+        estimator is linear)."""
+        c = np.asarray(c, float)
+        state = sla.cho_solve(self._factor, self._HsT @ (self.w ** 2 * c), check_finite=False)
+        r = (c - self.Hs @ state) * self.w
+        return float(r @ r)
+
     def omega_diag(self) -> np.ndarray:
         """Diagonal of the residual covariance ``Omega = R - H G^-1 H'``."""
         if self._omega is None:

@@ -199,10 +199,21 @@ def cmd_audit(args: argparse.Namespace) -> int:
         raise InputError("--trials must be >= 1")
     if args.sigma is not None and args.sigma <= 0:
         raise InputError("--sigma must be positive")
+    if args.accuracy is not None and not args.accuracy > 0:
+        raise InputError("--accuracy must be positive")
+    if args.accuracy is not None and (args.sigma is not None or args.model != "dc"):
+        raise InputError("--accuracy sets the DC meters' sigma: not with --sigma or --model ac")
+    if args.attack == "load" and args.model != "dc":
+        raise InputError("--attack load is defined on the DC model")
+    tie = _pairs(args.tie, "--tie")
+    if len(tie) > 1:
+        raise InputError("--tie takes one BUS=MW pair (the boundary bus)")
+    tie_bus, tie_mw = next(iter(tie.items())) if tie else (None, 0.0)
     out = run_audit(case, dfacts={r - 1: dx for r, dx in dfacts.items()}, attack=args.attack,
                     knowledge=args.knowledge, model=args.model, alpha=args.alpha,
                     trials=args.trials, seed=args.seed, sigma=args.sigma, scale=args.scale,
-                    rho=args.rho, targets=targets)
+                    rho=args.rho, targets=targets, tau=args.tau, tie_bus=tie_bus,
+                    tie_mw=tie_mw, accuracy=args.accuracy)
     if args.json:
         _emit(out)
         return EXIT_OK
@@ -231,10 +242,8 @@ def cmd_audit(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- simulate
 def cmd_simulate(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from detection import detection_metrics
     from fedrl.env import make_env
+    from fedrl.env.policies import make_policy, summarize
 
     if args.steps < 1:
         raise InputError("--steps must be >= 1")
@@ -245,42 +254,34 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if not args.json:
         print(f"calibrating the detectors ({args.warmup or env.cluster.warmup_steps} warm-up "
               "steps) ...", file=sys.stderr)
-    env.reset(seed=args.seed)
-    rng = np.random.default_rng(args.seed)
+    obs, _ = env.reset(seed=args.seed)
+    policy = make_policy(args.policy, args.seed)
     agents = list(env.possible_agents)
-    log = []
+    log: list[dict] = []
+    infos: dict = {}
+    episode = 0
     if not args.json:
-        head = " ".join(f"{a:>22}" for a in agents)
+        head = " ".join(f"{a:>26}" for a in agents)
         print(f"{'step':>4} {head}")
-        print(f"{'':>4} " + " ".join(f"{'atk flg iso  reward':>22}" for _ in agents))
+        print(f"{'':>4} " + " ".join(f"{'atk flg iso  imb MW  reward':>26}" for _ in agents))
     for t in range(args.steps):
         if not env.agents:
-            env.reset()
-        acts = {a: (rng.uniform(env.action_space(a).low, env.action_space(a).high)
-                    if args.policy == "random" else np.zeros(env.action_space(a).shape))
-                for a in env.agents}
-        _, rew, _, _, info = env.step(acts)
-        log.append({"step": t, "mg": info, "reward": rew})
+            obs, _ = env.reset()
+            infos = {}
+            episode += 1
+        acts = policy(env, obs, infos)
+        obs, rew, _, _, infos = env.step(acts)
+        log.append({"episode": episode, "step": t, "mg": infos, "reward": rew})
         if not args.json:
             cells = []
             for a in agents:
-                i = info[a]
+                i = infos[a]
                 atk = {"sparse": "SPR", "stealthy": "STL", None: " . "}[i["attack"]["kind"]]
                 flag = " F " if i["detector"]["flag"] else " . "
                 iso = " I " if i["islanded"] else " . "
-                cells.append(f"{atk:>4}{flag}{iso}{rew[a]:>9.3f}")
-            print(f"{t:>4} " + " ".join(f"{c:>22}" for c in cells))
-    summary = {}
-    for a in agents:
-        rows = [r["mg"][a] for r in log]
-        summary[a] = detection_metrics([r["attack"]["active"] for r in rows],
-                                       [r["detector"]["flag"] for r in rows],
-                                       [r["attack"]["burst_id"] if r["attack"]["active"] else -1
-                                        for r in rows],
-                                       [r["attack"]["kind"] for r in rows])
-        summary[a]["mean_reward"] = float(np.mean([r["reward"][a] for r in log]))
-        summary[a]["mean_delta_cost"] = float(np.mean([x["delta_cost"] for x in rows]))
-        summary[a]["shed_mwh"] = float(np.sum([x["shed_mw"] for x in rows]) * env.cluster.dt_h)
+                cells.append(f"{atk:>4}{flag}{iso}{i['imbalance_mw']:>8.2f}{rew[a]:>9.3f}")
+            print(f"{t:>4} " + " ".join(f"{c:>26}" for c in cells))
+    summary = summarize(log, agents, env.cluster.dt_h)
     out = {"preset": args.preset, "policy": args.policy, "steps": args.steps, "seed": args.seed,
            "metrics": summary, "islanding": env.islanding_statistics(),
            "devices": env.describe()}
@@ -296,16 +297,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         _emit(out)
         return EXIT_OK
     print()
-    print(f"{'':>6} {'recall':>7} {'burst':>6} {'prec.':>6} {'FPR':>6} {'eta_q':>6} "
-          f"{'reward':>8} {'dC $/h':>8} {'shed MWh':>9}")
-    for a, m in summary.items():
-        print(f"{a:>6} {m['recall']:>7.3f} {m['burst_recall']:>6.3f} {m['precision']:>6.3f} "
-              f"{m['fpr']:>6.3f} {m['eta_q']:>6.3f} {m['mean_reward']:>8.3f} "
-              f"{m['mean_delta_cost']:>8.2f} {m['shed_mwh']:>9.3f}")
+    print(f"{'':>6} {'recall':>7} {'stl.bur':>7} {'spr.bur':>7} {'prec.':>6} {'FPR':>6} "
+          f"{'eta_q':>6} {'reward':>8} {'dC $/h':>8} {'|imb| MW':>9} {'shed MWh':>9}")
+    for a in agents + ["mean"]:
+        m = summary[a]
+        print(f"{a:>6} {m['step_recall']:>7.3f} {m['stealthy_burst_recall']:>7.3f} "
+              f"{m['sparse_burst_recall']:>7.3f} {m['precision']:>6.3f} {m['fpr']:>6.3f} "
+              f"{m['eta_q']:>6.3f} {m['mean_reward']:>8.3f} {m['mean_delta_cost']:>8.2f} "
+              f"{m['mean_abs_imbalance_mw']:>9.2f} {m['shed_mwh']:>9.3f}")
     st = out["islanding"]
-    print(f"islanding: {st['events']} events, {st['attack_triggered_fraction']:.0%} during an "
-          f"attack, median duration {st['median_duration']:.0f} steps, shed "
-          f"{st['shed_energy_mwh']:.3f} MWh")
+    print(f"islanding: {st['events']} events ({st['open_events']} still open), "
+          f"{st['attack_triggered_fraction']:.0%} during an attack, median duration "
+          f"{st['median_duration']:.0f} steps, shed {st['shed_energy_mwh']:.3f} MWh")
     if args.plot:
         print(f"wrote {out['plot']}")
     return EXIT_OK
@@ -436,9 +439,12 @@ def build_parser() -> argparse.ArgumentParser:
     au.add_argument("case", metavar="CASE")
     au.add_argument("--dfacts", metavar="BR=DX,...",
                     help="the defender's current D-FACTS changes (1-based branch row = dx/x0)")
-    au.add_argument("--attack", choices=("none", "sparse", "stealthy"), default="stealthy",
+    au.add_argument("--attack", choices=("none", "sparse", "stealthy", "load"),
+                    default="stealthy",
                     help="none: false-alarm check; sparse: rho of the channels; stealthy: "
-                         "c = H_att a (default)")
+                         "c = H_att a with random angle shifts a (default); load: the "
+                         "environment's load-level attack (every load --tau higher, --tie more "
+                         "export, balanced at the reference bus; DC)")
     au.add_argument("--knowledge", default="base", metavar="base|lag:K|exact",
                     help="the configuration the attacker builds on (default base)")
     au.add_argument("--model", choices=("dc", "ac"), default="dc",
@@ -453,6 +459,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="stealthy attack: std of the angle shift per bus, radians (0.02)")
     au.add_argument("--rho", type=float, default=0.1,
                     help="sparse attack: fraction of channels attacked (0.1)")
+    au.add_argument("--tau", type=float, default=0.1,
+                    help="load attack: believed-load change as a fraction of the load, "
+                         "negative for lighter (0.1)")
+    au.add_argument("--tie", metavar="BUS=MW",
+                    help="load attack: also fake MW more export at this boundary bus")
+    au.add_argument("--accuracy", type=float, default=None,
+                    help="DC meters accurate to this fraction of their nominal reading (at "
+                         "least 0.002 p.u.), as the environment's (0.01 there); instead of "
+                         "--sigma")
     au.add_argument("--targets", metavar="BUS,...",
                     help="stealthy attack on these buses' states only (MATPOWER numbers)")
     au.add_argument("--json", action="store_true", help="print one JSON object")
@@ -460,13 +475,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     si = sub.add_parser(
         "simulate", help="run the microgrid cluster under attack with a scripted policy",
-        description="Run the PettingZoo cluster environment with a scripted policy (zero: no "
-                    "MTD action; random: uniform over the action spaces) under FDI attack "
-                    "bursts: a per-step table of attacks, detector flags, islanding and "
-                    "rewards, then detection metrics and islanding statistics per microgrid.")
+        description="Run the PettingZoo cluster environment with a scripted policy under FDI "
+                    "attack bursts: a per-step table of attacks, detector flags, islanding, "
+                    "the import imbalance and rewards, then detection metrics, costs and "
+                    "islanding statistics per microgrid.",
+        epilog="Policies: zero (no action, no MTD), max_mtd (every D-FACTS device at +-20 %% "
+               "with random signs every step), random (uniform over the action spaces), "
+               "eta_rule (maximal MTD while the anomaly score exceeds 0.2, islanding while it "
+               "exceeds 0.5), oracle_island / oracle_island_mtd (island exactly during "
+               "attacks, reading the attack schedule: an upper bound), island_always.")
     si.add_argument("--preset", choices=("ieee30", "ieee118"), default="ieee30")
     si.add_argument("--steps", type=int, default=96, help="steps to run (96 = two days)")
-    si.add_argument("--policy", choices=("zero", "random"), default="zero")
+    from fedrl.env.policies import POLICIES
+    si.add_argument("--policy", choices=POLICIES, default="zero")
     si.add_argument("--seed", type=int, default=0)
     si.add_argument("--warmup", type=int, default=None,
                     help="detector calibration steps (default: the preset's, 200 / 280)")

@@ -54,7 +54,7 @@ def plot_simulation(log: list[dict], agents: list[str], v_band: tuple[float, flo
     """Voltages, costs, attack bursts and flags, islanding and shedding over time, per MG."""
     plt = _pyplot()
     steps = np.array([row["step"] for row in log])
-    fig, axes = plt.subplots(4, 1, figsize=(11, 10), sharex=True, constrained_layout=True)
+    fig, axes = plt.subplots(5, 1, figsize=(11, 12), sharex=True, constrained_layout=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     ax = axes[0]
     for i, a in enumerate(agents):
@@ -77,6 +77,13 @@ def plot_simulation(log: list[dict], agents: list[str], v_band: tuple[float, flo
     ax.legend(fontsize=7, ncol=4)
     ax = axes[2]
     for i, a in enumerate(agents):
+        ax.plot(steps, [row["mg"][a].get("imbalance_mw", 0.0) for row in log],
+                color=colors[i % len(colors)], lw=1, label=a)
+    ax.axhline(0, color="k", lw=0.6)
+    ax.set_ylabel("import imbalance (MW)\n(metered - scheduled)")
+    ax.legend(fontsize=7, ncol=4)
+    ax = axes[3]
+    for i, a in enumerate(agents):
         y = len(agents) - i
         for row in log:
             info = row["mg"][a]
@@ -89,7 +96,7 @@ def plot_simulation(log: list[dict], agents: list[str], v_band: tuple[float, flo
                 color="tab:blue", lw=0.8)
     ax.set_yticks(range(len(agents), 0, -1), agents)
     ax.set_ylabel("attacks (red stealthy,\norange sparse), flags |,\nscore (blue)")
-    ax = axes[3]
+    ax = axes[4]
     for i, a in enumerate(agents):
         y = len(agents) - i
         iso = [row["step"] for row in log if row["mg"][a]["islanded"]]

@@ -99,6 +99,7 @@ class IslandingEvent:
     start: int
     end: int | None = None
     attack_triggered: bool = False
+    episode: int = 0
     pre: dict[int, Snapshot] = field(default_factory=dict)       # mg and neighbours
     during: dict[int, list[Snapshot]] = field(default_factory=dict)
     post: dict[int, Snapshot] = field(default_factory=dict)
@@ -111,7 +112,9 @@ class IslandingEvent:
 class IslandingEventTracker:
     """Follows the islanding state of every microgrid and records each event.
 
-    Call :meth:`record` once per step with one :class:`Snapshot` per microgrid (in order).
+    Call :meth:`record` once per step with one :class:`Snapshot` per microgrid (in order),
+    :meth:`close` at the end of an episode and :meth:`new_episode` before the next: events
+    accumulate over episodes until :meth:`clear`.
     """
 
     def __init__(self, neighbours: Sequence[Sequence[int]], dt_h: float) -> None:
@@ -120,12 +123,30 @@ class IslandingEventTracker:
         self.events: list[IslandingEvent] = []
         self._open: dict[int, IslandingEvent] = {}
         self._last: list[Snapshot] | None = None
+        self.episode = -1
+
+    def new_episode(self) -> None:
+        """Start an episode: an event left open by an unfinished one is closed where it was
+        last seen; step numbers restart."""
+        for ev in self._open.values():
+            ev.end = (ev.during[ev.mg][-1].step + 1) if ev.during.get(ev.mg) else ev.start
+            self.events.append(ev)
+        self._open.clear()
+        self._last = None
+        self.episode += 1
+
+    def clear(self) -> None:
+        """Forget every event (the statistics start again)."""
+        self.events.clear()
+        self._open.clear()
+        self._last = None
 
     def record(self, snaps: Sequence[Snapshot]) -> None:
         for mg, snap in enumerate(snaps):
             group = [mg] + self.neighbours[mg]
             if snap.islanded and mg not in self._open:
-                ev = IslandingEvent(mg=mg, start=snap.step, attack_triggered=snap.attack)
+                ev = IslandingEvent(mg=mg, start=snap.step, attack_triggered=snap.attack,
+                                    episode=max(self.episode, 0))
                 if self._last is not None:
                     ev.pre = {g: self._last[g] for g in group}
                 ev.during = {g: [] for g in group}
@@ -150,10 +171,18 @@ class IslandingEventTracker:
         self._open.clear()
 
     def statistics(self) -> dict:
-        """The figures of ``tab:island_real`` over the closed events."""
-        ev = self.events
+        """The figures of ``tab:island_real`` over the events so far: closed ones, and those
+        still open counted up to the last recorded step (``open_events`` says how many)."""
+        still = []
+        for e in self._open.values():
+            last = e.during[e.mg][-1].step + 1 if e.during.get(e.mg) else e.start
+            still.append(IslandingEvent(mg=e.mg, start=e.start, end=last,
+                                        attack_triggered=e.attack_triggered, pre=e.pre,
+                                        during=e.during, episode=e.episode))
+        ev = self.events + still
         if not ev:
-            return {"events": 0, "attack_triggered_fraction": 0.0, "mean_duration": 0.0,
+            return {"events": 0, "open_events": 0, "attack_triggered_fraction": 0.0,
+                    "mean_duration": 0.0,
                     "median_duration": 0.0, "shed_energy_mwh": 0.0,
                     "neighbour_co_island_rate": 0.0, "neighbour_vm_min": float("nan"),
                     "neighbour_vm_min_mean": float("nan"), "neighbour_cost_shift": 0.0}
@@ -169,7 +198,7 @@ class IslandingEventTracker:
                 vmins.append(min(s.vm_min for s in snaps))
                 if g in e.pre:
                     shifts.append(np.mean([s.cost for s in snaps]) - e.pre[g].cost)
-        return {"events": len(ev),
+        return {"events": len(ev), "open_events": len(still),
                 "attack_triggered_fraction": float(np.mean([e.attack_triggered for e in ev])),
                 "mean_duration": float(durations.mean()),
                 "median_duration": float(np.median(durations)),

@@ -45,3 +45,14 @@ def rel(a: float, b: float) -> float:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def calibration30() -> dict:
+    """The ieee30 cluster (seed 0) calibrated once with the paper's 200-step warm-up, shared
+    by every test that builds that preset with seed 0 (the detectors' calibration depends on
+    the physics and the seed, not on the attack settings)."""
+    from fedrl.env import make_env
+    env = make_env("ieee30", seed=0)
+    env.reset(seed=0)
+    return env.calibration_state()

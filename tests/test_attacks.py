@@ -11,9 +11,11 @@ from conftest import rel
 from detection import (
     ACStateEstimator,
     BurstProcess,
+    BurstState,
     ConfigHistory,
     DCStateEstimator,
     Knowledge,
+    LoadLevelAttack,
     Meter,
     SparseAttack,
     StealthyAttack,
@@ -182,3 +184,36 @@ def test_knowledge_and_history():
     assert Knowledge.parse("exact").reactances(h)[0] == 4.0
     assert Knowledge.parse("base").reactances(h)[0] == 1.0
     assert Knowledge.parse("lag:10").reactances(h)[0] == 1.0
+
+
+def test_load_level_attack_ramps_up_and_down_and_stays_in_the_day_range(rng):
+    att = LoadLevelAttack(tau=0.15, ramp=3)
+    for length in (3, 5, 8):
+        g = [att.gamma(BurstState(True, "stealthy", 0, j, length)) for j in range(length)]
+        expected = [0.15 * min(1, (j + 1) / 3, (length - j) / 3) for j in range(length)]
+        assert g == pytest.approx(expected)
+        assert max(abs(np.diff([0.0] + g + [0.0]))) <= 0.05 + 1e-12     # never a jump
+    assert att.gamma(BurstState(False, None, -1, 0)) == 0.0
+    # towards the day's mean, clipped inside the day's range (shrunk by 10 % at each end)
+    assert att.draw_sign(1.2, 1.0, rng) == -1.0 and att.draw_sign(0.8, 1.0, rng) == 1.0
+    assert att.within(-0.15, 0.7, 0.6, 1.3) == pytest.approx((0.6 + 0.07) / 0.7 - 1)
+    assert att.within(0.15, 0.7, 0.6, 1.3) == 0.15
+    assert att.within(0.15, 1.3, 0.6, 1.3) == 0.0
+    with pytest.raises(ValueError):
+        LoadLevelAttack(tau=1.5)
+    dp = LoadLevelAttack.injection_change(np.array([0.0, 0.2, 0.3]), 0.1, 0, 0.05)
+    assert dp == pytest.approx([-0.05, -0.02, -0.03])
+
+
+def test_audit_load_attack_theory_matches_monte_carlo():
+    case = load_case("case30")
+    base = run_audit(case, attack="load", tau=0.05, accuracy=0.01, trials=300, seed=1)
+    assert base["residual_rise"]["max"] == pytest.approx(0.0, abs=1e-9)   # no MTD: hidden
+    assert base["detection_probability"]["monte_carlo"] < 0.04
+    out = run_audit(case, dfacts={1: 0.2, 27: -0.2, 10: 0.2}, attack="load", tau=0.05,
+                    tie_bus=22, tie_mw=5.0, accuracy=0.01, trials=600, seed=2)
+    dp = out["detection_probability"]
+    assert 0.2 < dp["theory"] < 0.98
+    assert abs(dp["theory"] - dp["monte_carlo"]) < 4 * dp["monte_carlo_stderr"] + 0.01
+    with pytest.raises(ValueError, match="DC"):
+        run_audit(case, attack="load", model="ac")

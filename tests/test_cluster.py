@@ -28,7 +28,9 @@ def test_ieee30_preset_is_the_papers_setup():
     assert p.neighbours(0) == [1, 2] and p.neighbours(1) == [0, 2, 3]
     assert p.neighbours(2) == [0, 1, 3] and p.neighbours(3) == [1, 2]
     assert p.v_band == (0.94, 1.06) and p.warmup_steps == 200
-    assert len({tuple(d.row for d in m.dfacts) for m in p.microgrids}) == 4   # all differ
+    # each MG's devices sit where they expose its attacks best (greedy): a smaller set is the
+    # prefix of a larger one when the load mixes agree, so MG3's 4 lines lie inside MG2's 6
+    assert {d.row for d in p.microgrids[2].dfacts} <= {d.row for d in p.microgrids[1].dfacts}
 
 
 def test_ieee118_preset():
@@ -110,3 +112,27 @@ def test_event_tracker_statistics():
     assert st["neighbour_vm_min"] == pytest.approx(0.95)
     assert 0 < st["neighbour_co_island_rate"] <= 1
     assert st["attack_triggered_fraction"] == pytest.approx(0.5)
+
+
+def test_event_tracker_accumulates_over_episodes_and_counts_open_events():
+    tr = IslandingEventTracker([[1], [0]], dt_h=0.5)
+    for _ in range(3):
+        tr.new_episode()
+        for t in range(6):
+            tr.record([_snap(t, 1 <= t <= 4, attack=(t == 1)), _snap(t, False)])
+        tr.close(6)
+    st = tr.statistics()
+    assert st["events"] == 3 and st["open_events"] == 0
+    assert sorted({e.episode for e in tr.events}) == [0, 1, 2]
+    assert st["attack_triggered_fraction"] == 1.0 and st["median_duration"] == 4
+    tr.new_episode()                              # one open mid-episode: counted so far
+    for t in range(3):
+        tr.record([_snap(t, t >= 1), _snap(t, False)])
+    st = tr.statistics()
+    assert st["events"] == 4 and st["open_events"] == 1
+    assert max(e.duration for e in tr.events) == 4        # the open one is not closed yet
+    tr.new_episode()                              # a new episode closes it where it was seen
+    assert tr.statistics()["events"] == 4 and tr.statistics()["open_events"] == 0
+    assert tr.events[-1].duration == 2
+    tr.clear()
+    assert tr.statistics()["events"] == 0

@@ -167,3 +167,31 @@ def test_every_test_fires_at_about_its_nominal_rate_on_fresh_clean_data():
     for t in det.config.tests:
         assert np.mean([o.votes[t] for o in out]) < 0.03, t
     assert np.mean([o.flag for o in out]) < 0.03
+
+
+def test_a_solo_test_raises_the_flag_alone_and_the_score_counts_it():
+    rng = np.random.default_rng(3)
+    m = 40
+    det = MultiStatDetector(m, DetectorConfig(tests=("magnitude", "mahalanobis", "chi2"),
+                                              tau_vote=2, solo=("chi2",)))
+    Z = 1 + 0.01 * rng.normal(size=(300, m))
+    J = rng.chisquare(20, 300)
+    det.calibrate(Z, J=J)
+    z = 1 + 0.01 * rng.normal(size=m)
+    quiet = det.step(z, J=5.0)
+    assert not quiet.flag and quiet.score < 0.05
+    alarm = det.step(z, J=10 * det.thresholds["chi2"])           # the residual test alone
+    assert alarm.votes["chi2"] and alarm.n_votes == 1 and alarm.flag and alarm.score > 0.99
+    # two votes of the other tests flag as before
+    far = z + 50 * det.scale
+    one = det.step(far, J=5.0)
+    assert one.votes["magnitude"] + one.votes["mahalanobis"] == 2 and one.flag
+    det2 = MultiStatDetector(m, DetectorConfig(tests=("magnitude", "mahalanobis", "chi2"),
+                                               tau_vote=2, solo=()))
+    det2.calibrate(Z, J=J)
+    assert not det2.step(z, J=10 * det.thresholds["chi2"]).flag   # a vote of 1 of 3
+    with pytest.raises(ValueError, match="solo"):
+        DetectorConfig(tests=("magnitude",), solo=("chi2",))
+    restored = MultiStatDetector.from_state_dict(det.state_dict())
+    assert restored.config.solo == ("chi2",)
+    assert restored.step(z, J=10 * det.thresholds["chi2"]).flag

@@ -240,7 +240,7 @@ def test_actions_at_the_box_bounds_are_not_reported_as_clipped(env30):
 
 
 def test_an_unconverged_ac_check_gives_a_finite_penalised_reward(env30, monkeypatch):
-    import fedrl.env as envmod
+    import fedrl.env.core as envmod
     real = envmod.ac_check
 
     def broken(opf, res, **kwargs):

@@ -6,6 +6,11 @@ set-points are the case's ``Vg`` for a DC dispatch and the OPF's ``sqrt(w)`` for
 Loads are the OPF's (shed load removed at constant power factor, the boundary export added,
 BES net output injected at its bus). When islanded, the upstream generators are off and the
 in-service local generator with the largest ``Pmax`` becomes the slack (ties: first listed).
+
+The loads and the export can be overridden: an operator dispatches on the loads it believes,
+and ``pd_mw``, ``qd_mvar`` (the loads actually served, shedding already applied) and
+``export_mw`` (the tie exchange that actually flows) then give the physics of that dispatch —
+the slack covering whatever the belief got wrong.
 """
 
 from __future__ import annotations
@@ -22,24 +27,36 @@ if TYPE_CHECKING:
 
 
 def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: int = 20,
-             v0: np.ndarray | None = None) -> ACCheck:
+             v0: np.ndarray | None = None, pd_mw: np.ndarray | None = None,
+             qd_mvar: np.ndarray | None = None, export_mw: float | None = None) -> ACCheck:
     """Run the AC power flow for ``result``'s dispatch and report limits and violations.
 
     ``v0`` (complex bus voltages, e.g. the previous step's solution) warm-starts the Newton
-    iterations; generator buses still start at their voltage set-points.
+    iterations; generator buses still start at their voltage set-points. ``pd_mw`` and
+    ``qd_mvar`` (both or neither, every bus) replace the OPF's loads net of its shedding, and
+    ``export_mw`` its boundary export (see the module docstring).
     """
     net, base = opf.net, opf.base
     pf = opf.acpf
     pg = result.pg[net.gen_rows] / base
-    pd = opf._get(opf.p_pd).copy()
-    qd = opf._get(opf.p_qd).copy()
-    shed = result.shed_mw / base
-    with np.errstate(divide="ignore", invalid="ignore"):
-        frac = np.where(pd > 0, shed / pd, 0.0)
-    pd = pd - shed
-    qd = qd * (1.0 - frac)
+    if (pd_mw is None) != (qd_mvar is None):
+        raise ValueError("pass both pd_mw and qd_mvar, or neither")
+    if pd_mw is not None:
+        pd = np.asarray(pd_mw, float) / base
+        qd = np.asarray(qd_mvar, float) / base
+        if pd.shape != (net.n_bus,) or qd.shape != (net.n_bus,):
+            raise ValueError(f"pd_mw and qd_mvar need {net.n_bus} entries")
+    else:
+        pd = opf._get(opf.p_pd).copy()
+        qd = opf._get(opf.p_qd).copy()
+        shed = result.shed_mw / base
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(pd > 0, shed / pd, 0.0)
+        pd = pd - shed
+        qd = qd * (1.0 - frac)
+    export = result.export_mw if export_mw is None else float(export_mw)
     if opf.boundary_index is not None:
-        pd[opf.boundary_index] += result.export_mw / base
+        pd[opf.boundary_index] += export / base
     if len(opf.bes):
         np.add.at(pd, opf.bes_bus, -result.bes.p_mw / base)
     _, _, vg = net.gen_setpoints()

@@ -4,24 +4,36 @@
 PettingZoo ``ParallelEnv`` with agents ``mg_1 ... mg_M``. Each agent acts with
 ``[dx (|L_D|), p_bes (|B|) MW, p_tie (|N_i|) MW, alpha_iso]`` (``eq:action``, in physical units,
 out-of-range values clipped and reported) and observes the fixed-length features of
-:mod:`fedrl.features`. One step runs the seven stages of the design:
+:mod:`fedrl.env.features`. One step, per microgrid:
 
-1. MTD set-points (D-FACTS reactances, BES set-points, tie requests) are read;
-2. islanding hysteresis (``eq:island``) turns ``alpha_iso`` into ``I_iso``;
-3. tie requests settle pairwise, ``P_ij = (p_ij - p_ji) / 2``, into boundary-bus loads;
-4. each MG's compiled DC OPF is re-solved (loads of the day's step, BES state of charge);
-5. an AC power flow checks the dispatch (non-convergence: a flagged, penalised fallback);
-6. measurements ``z = h(x) + e`` (bus injections, branch flows) are taken from the AC state and
-   attacked when a burst is active (sparse or stealthy, per MG);
-7. the detector (WLS residual, the multi-statistic vote) flags, and the reward ``eq:reward``
-   is computed.
+1. attack bursts of this step are known (drawn at the end of the previous step, so that an
+   oracle baseline can look ahead: :meth:`MicrogridClusterEnv.attack_preview`);
+2. islanding hysteresis (``eq:island``) turns ``alpha_iso`` into ``I_iso``; tie requests settle
+   pairwise, ``P_ij = (p_ij - p_ji) / 2``; during a burst the schedule the attacked MG
+   receives over the tie channel is falsified (not when islanded: no schedule crosses an open
+   breaker);
+3. the compiled DC OPF is re-solved on what the operator *believes* — its loads (state
+   estimate or forecast, :mod:`fedrl.env.operator`) and the tie schedule it received — with
+   the MTD set-points, the BES set-points and state of charge;
+4. the physics runs on the *true* loads: islanded, the paper's proportional shedding and the
+   local generators' share of the mismatch; the AC power flow checks the dispatch (a
+   non-convergence is a flagged, penalised fallback);
+5. measurements ``z = h(x) + e`` (bus injections, from-end flows; meters accurate to 1 % of
+   their nominal reading) are taken from the AC state, and the attack is added: the stealthy
+   load-level attack (:class:`detection.LoadLevelAttack`) or a sparse one, each with the tie
+   falsification masked in the boundary meters;
+6. DC WLS state estimation (the DC model's approximation error at the operating point
+   removed, see :meth:`MicrogridClusterEnv._estimate`) and the detector (the paper's four
+   statistics, 2 votes of 4, with the chi-squared residual test as a solo alarm); the flag
+   decides where the next step's loads come from (estimate, or forecast when flagged);
+7. the bill (imbalance settlement connected, local costs islanded) and the reward
+   ``eq:reward``.
 
-Rewards (:class:`RewardWeights`) are normalised by each MG's own scale — its mean no-MTD cost
-``C_base`` and mean load ``D_base`` — so that the terms are comparable: +1 for a detected
-attack is worth a 10 % cost increase, or 5 % of the load shed, or two islanded steps. The
-no-MTD reference cost of ``Delta C`` (D-FACTS at x0, no BES or tie action, connected) depends
-only on the MG and the step of the day (Algorithm 1 restores baseline loads every episode), so
-it is solved once per (MG, step) and cached: it does not double the step's cost.
+An undetected attack therefore mis-schedules the next import (and the present tie flow) and
+costs money at the imbalance price; a detected one costs the forecast's error; islanding cuts
+the tie channel and the settlement. Rewards (:class:`RewardWeights`) are normalised by each
+MG's own scale. The no-MTD reference cost of ``Delta C`` depends on the MG and the step only
+(Algorithm 1 restores baseline loads every episode) and is computed once, at the first reset.
 
 The detector is calibrated by Algorithm 1's warm-up (200 steps on the 30-bus cluster, 280 on the
 118-bus one; random-uniform actions 75 % of the time, zero 25 %; no attacks), then frozen; its
@@ -31,9 +43,10 @@ state is saved with :meth:`MicrogridClusterEnv.calibration_state` and restored t
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -42,17 +55,19 @@ from pettingzoo import ParallelEnv
 
 from detection import (
     BurstProcess,
+    BurstState,
     ConfigHistory,
     DCStateEstimator,
-    DetectorConfig,
     KalmanTracker,
     Knowledge,
+    LoadLevelAttack,
     Meter,
     MultiStatDetector,
     SparseAttack,
-    StealthyAttack,
 )
-from fedrl.features import CLIP, ObservationBuilder, ObsInputs
+from fedrl.env.config import EnvConfig, RewardWeights
+from fedrl.env.features import CLIP, ObservationBuilder, ObsInputs
+from fedrl.env.operator import Operator, Reference
 from gridopt import DCOPF, ACMeasurementModel, MeasurementSet, idx
 from gridopt.cluster import (
     IslandingController,
@@ -63,70 +78,11 @@ from gridopt.cluster import (
 )
 from gridopt.errors import GridoptError
 from gridopt.microgrid import ClusterPreset, preset
+from gridopt.mtd import InjectionResponse, reading_sigma
 from gridopt.opf.accheck import ac_check
 
 STAGES = ("opf", "ac_check", "estimation", "detector", "other")
-
-
-@dataclass
-class RewardWeights:
-    """Weights of ``eq:reward``; costs, losses and shedding enter relative to the MG's scale."""
-
-    r_base: float = 1.0
-    w_cost: float = 10.0        # x Delta C / C_base
-    w_volt: float = 0.05        # x buses outside the voltage band
-    w_ol: float = 0.1           # x branches above 100 % loading
-    w_ol_sev: float = 1.0       # x sum of (loading - 100 %) / 100 %
-    w_loss: float = 1.0         # x losses / D_base
-    w_mtd: float = 0.2          # x mean |dx| / dx_max
-    w_shed: float = 20.0        # x shed / D_base
-    w_iso: float = 0.5          # x islanded
-    b_det: float = 1.0          # detection of an active attack
-    p_fa: float = 0.5           # false alarm
-    w_fail: float = 2.0         # OPF failure or AC-check fallback (our addition)
-
-
-@dataclass
-class EnvConfig:
-    """Everything an environment is built from; the defaults are the paper's where it says."""
-
-    preset: str = "ieee30"
-    seed: int = 0
-    k_steps: int = 48
-    tau_iso: float = 0.5
-    t_iso_min: int = 4
-    p_atk: float = 0.45
-    l_min: int = 3
-    l_max: int = 8
-    attack_kinds: dict = field(default_factory=lambda: {"sparse": 0.5, "stealthy": 0.5})
-    knowledge: str = "base"
-    stealthy_scale: float = 0.005       # rad per bus: a few noise sigmas on the flows
-    sparse_rho: float = 0.1
-    sparse_magnitude: tuple[float, float] = (0.1, 0.3)
-    sigma: float = 0.01
-    # the paper's four statistics plus the chi-squared residual test, 2 votes of 5: Algorithm 1
-    # calibrates a chi-squared threshold, and the residual test is where D-FACTS moving-target
-    # defence acts (the four raw-measurement statistics cannot tell a column-space attack)
-    detector: DetectorConfig = field(default_factory=lambda: DetectorConfig(
-        tests=("magnitude", "mahalanobis", "autoencoder", "cusum", "chi2"), tau_vote=2))
-    warmup_steps: int | None = None
-    warmup_random_fraction: float = 0.75
-    reward: RewardWeights = field(default_factory=RewardWeights)
-    nan_actions: str = "raise"          # or "replace": NaN/Inf become 0 and the step is flagged
-    # Clarabel: in the environment the set-points jump every step, which defeats OSQP's warm
-    # start (measured on ieee30: median 0.9 ms and worst 2 ms against 2 ms and 96 ms)
-    opf_solver: str | None = "CLARABEL"
-    calibration: str | dict | None = None
-    load_noise: float = 0.03
-
-    def __post_init__(self) -> None:
-        if isinstance(self.reward, dict):
-            self.reward = RewardWeights(**self.reward)
-        if isinstance(self.detector, dict):
-            self.detector = DetectorConfig(**self.detector)
-        if self.nan_actions not in ("raise", "replace"):
-            raise ValueError("nan_actions must be 'raise' or 'replace'")
-        Knowledge.parse(self.knowledge)
+_IDLE = BurstState(False, None, -1, 0)
 
 
 def make_env(preset: str = "ieee30", seed: int = 0, **overrides) -> MicrogridClusterEnv:
@@ -140,7 +96,8 @@ def make_env(preset: str = "ieee30", seed: int = 0, **overrides) -> MicrogridClu
 
 
 class _MG:
-    """Per-microgrid machinery: compiled OPF, meter, estimator, detector, attack state."""
+    """Per-microgrid machinery: compiled OPF, operator rules, meter, estimator, detector, the
+    attacker's state."""
 
     def __init__(self, mg, cfg: EnvConfig, cluster: ClusterPreset, index: int) -> None:
         self.mg, self.index = mg, index
@@ -148,10 +105,16 @@ class _MG:
         self.opf = DCOPF(self.net, dfacts=mg.dfacts, bes=mg.bes, boundary_bus=mg.boundary_bus,
                          upstream_gens=mg.upstream_gens, dt_h=cluster.dt_h,
                          solver=cfg.opf_solver, v_band=cluster.v_band)
+        self.operator = Operator(self.opf, mg.forecast,
+                                 imbalance_price_ratio=cfg.imbalance_price_ratio)
         chans = MeasurementSet.dc_default(self.net)
-        self.meter = Meter(self.net, chans, model="dc", sigma=cfg.sigma)
+        sigma = cfg.sigma if cfg.sigma is not None else reading_sigma(
+            self.net, chans, cfg.meter_accuracy, cfg.meter_floor)
+        self.meter = Meter(self.net, chans, model="dc", sigma=sigma)
         self.physics = ACMeasurementModel(self.net, chans)     # z from the AC state
         self.estimator = DCStateEstimator(self.meter)
+        self.response = InjectionResponse(self.meter.model)    # the attacker's DC model
+        self.inj_rows = np.arange(chans.p_inj.size)             # p_inj of every bus first
         self.detector = MultiStatDetector(self.meter.m, cfg.detector)
         self.kalman = KalmanTracker(self.meter, q=1e-5) if "kalman" in cfg.detector.tests \
             else None
@@ -159,12 +122,16 @@ class _MG:
         self.islanding = IslandingController(cfg.tau_iso, cfg.t_iso_min)
         self.burst = BurstProcess(cfg.p_atk, cfg.l_min, cfg.l_max, cfg.attack_kinds)
         self.sparse = SparseAttack(cfg.sparse_rho, tuple(cfg.sparse_magnitude))
-        self.stealthy = StealthyAttack(Knowledge.parse(cfg.knowledge), scale=cfg.stealthy_scale)
-        self.history_len = max(64, self.stealthy.knowledge.lag + 2)
+        tau = cluster.attack_tau if cfg.attack_tau is None else cfg.attack_tau
+        tie = cluster.attack_tie if cfg.tie_attack is None else cfg.tie_attack
+        self.stealthy = LoadLevelAttack(tau, cfg.attack_ramp, cfg.attack_sign, tuple(tie))
+        self.knowledge = Knowledge.parse(cfg.knowledge)
+        self.history_len = max(64, self.knowledge.lag + 2)
         n_d, n_b, n_n = len(mg.dfacts), len(mg.bes), len(self.neighbours)
         self.slices = (slice(0, n_d), slice(n_d, n_d + n_b), slice(n_d + n_b, n_d + n_b + n_n),
                        n_d + n_b + n_n)
         cap = cluster.tie_capacity_mw
+        self.tie_capacity = cap
         # float64 bounds for clipping (the float32 ones of the Box may round outward)
         self.low = np.r_[[d.dx_min for d in mg.dfacts], [-u.p_mw for u in mg.bes],
                          np.full(n_n, -cap), 0.0]
@@ -172,15 +139,22 @@ class _MG:
                           np.full(n_n, cap), 1.0]
         self.e_mwh = np.array([u.e_mwh for u in mg.bes])
         self.dx_max = np.array([max(abs(d.dx_min), abs(d.dx_max)) for d in mg.dfacts])
-        self.ref_cost: dict[int, float] = {}
-        self.att_key: bytes | None = None
-        self.att_H: np.ndarray | None = None
+        ref = self.meter.model.ref
+        isl = self.opf.island_slack
+        self.island_bus = int(self.net.gen_bus[isl]) if isl is not None else None
+        self.va_ref = float(np.deg2rad(self.net.case.bus[ref, idx.VA]))
+        levels = np.array([mg.forecast(k)[0].sum() for k in range(mg.k_steps)])
+        self.mean_load = float(levels.mean())
+        self.level_range = (float(levels.min()) / self.mean_load,
+                            float(levels.max()) / self.mean_load)
         self.reset_state()
 
     def reset_state(self) -> None:
         """A new episode: batteries at half charge (Algorithm 1), connected, no burst, no
-        detector memory, and the attacker's view of the D-FACTS history starts at the base."""
+        detector memory, the attacker's view of the D-FACTS history at the base, and the
+        operator's first belief the forecast."""
         self.soc = np.array([0.5 * u.e_mwh for u in self.mg.bes])
+        self.soc0 = self.soc.copy()
         self.islanding.reset()
         self.burst.reset()
         self.detector.reset()
@@ -189,29 +163,39 @@ class _MG:
         self.v_warm: np.ndarray | None = None       # the AC check's warm start
         self.eta = 0.0
         self.kalman_ready = False
+        self.belief = self.mg.forecast(0)[0].copy()
+        self.belief_source = "forecast"
+        self.next_burst: BurstState = _IDLE
+        self.attack_sign, self.attack_tie = 1.0, 0.0
+        self.last_imbalance = 0.0
 
 
 class MicrogridClusterEnv(ParallelEnv):
     """A PettingZoo ``ParallelEnv`` over a cluster of microgrids (see the module docstring)."""
 
-    metadata = {"name": "brfed_microgrid_cluster_v0", "render_modes": []}
+    metadata = {"name": "brfed_microgrid_cluster_v1", "render_modes": []}
 
     def __init__(self, config: EnvConfig | None = None) -> None:
         self.config = cfg = config or EnvConfig()
         self.cluster = preset(cfg.preset, cfg.seed, load_noise=cfg.load_noise,
-                              k_steps=cfg.k_steps)
+                              load_ar=cfg.load_ar, load_mix=cfg.load_mix,
+                              local_capacity=cfg.local_capacity, k_steps=cfg.k_steps,
+                              meter_accuracy=cfg.meter_accuracy, meter_floor=cfg.meter_floor)
         self.mgs = [_MG(mg, cfg, self.cluster, i) for i, mg in enumerate(self.cluster.microgrids)]
         self.possible_agents = [m.mg.name for m in self.mgs]
         self.agents: list[str] = []
         self.render_mode = None
-        first = self.mgs[0]
-        gen = first.net.case.gen[first.net.gen_rows]
-        self._features = [
-            ObservationBuilder(m.net.n_bus, gen[:, idx.PMAX], m.net.case.bus[:, idx.PD],
-                               np.array([u.p_mw for u in m.mg.bes]),
-                               self.cluster.tie_capacity_mw * max(1, len(m.neighbours)),
-                               cfg.t_iso_min, cfg.k_steps) for m in self.mgs]
+        self._features = []
+        for m in self.mgs:
+            gen = m.net.case.gen[m.net.gen_rows]
+            self._features.append(ObservationBuilder(
+                m.net.n_bus, gen[:, idx.PMAX], m.net.case.bus[:, idx.PD],
+                np.array([u.p_mw for u in m.mg.bes]),
+                self.cluster.tie_capacity_mw * max(1, len(m.neighbours)), cfg.t_iso_min,
+                cfg.k_steps, load_scale_mw=m.mean_load))
         size = self._features[0].size
+        if any(f.size != size for f in self._features):
+            raise RuntimeError("the microgrids' observations differ in length")
         self._obs_space = {a: spaces.Box(-CLIP, CLIP, shape=(size,), dtype=np.float32)
                            for a in self.possible_agents}
         self._act_space = {m.mg.name: spaces.Box(m.low.astype(np.float32),
@@ -220,13 +204,15 @@ class MicrogridClusterEnv(ParallelEnv):
         self.timings = dict.fromkeys(STAGES, 0.0)
         self.steps_run = 0
         self.calibrated = False
+        self._references_ready = False
         if cfg.calibration is not None:
             state = cfg.calibration
             if isinstance(state, (str, Path)):
                 state = json.loads(Path(state).read_text())
             self.load_calibration(state)
         self._rng = np.random.default_rng(cfg.seed)
-        self._base_scale: list[tuple[float, float]] | None = None
+        self._attack_rng = np.random.default_rng([cfg.seed, 1])
+        self._scales: list[tuple[float, float]] = []
         self.tracker = IslandingEventTracker([m.neighbours for m in self.mgs],
                                              self.cluster.dt_h)
         self._k = 0
@@ -242,24 +228,51 @@ class MicrogridClusterEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
+            self._attack_rng = np.random.default_rng([seed, 1])
+        if not self._references_ready:
+            self._prepare_references()
         if not self.calibrated:
             self.calibrate()
         for m in self.mgs:
             m.reset_state()
         self._k = 0
         self.agents = list(self.possible_agents)
-        self.tracker = IslandingEventTracker([m.neighbours for m in self.mgs],
-                                             self.cluster.dt_h)
+        self.tracker.new_episode()
+        self._draw_bursts()
         obs = {}
         for i, m in enumerate(self.mgs):
-            pd, _ = m.mg.loads(0)
             gen = m.net.case.gen[m.net.gen_rows]
             obs[m.mg.name] = self._features[i].build(ObsInputs(
-                vm=m.net.case.bus[:, idx.VM], pg_mw=gen[:, idx.PG], pd_mw=pd,
+                vm=m.net.case.bus[:, idx.VM], pg_mw=gen[:, idx.PG], pd_mw=m.belief,
                 soc_frac=m.soc / m.e_mwh, bes_mw=np.zeros(len(m.mg.bes)), eta=0.0,
                 islanded=False, hold=0, export_mw=0.0, gross_tie_mw=0.0, step=0,
                 mtd_effort=0.0))
         return obs, {a: {"step": 0} for a in self.agents}
+
+    def _prepare_references(self) -> None:
+        """Every (MG, step) no-MTD perfect-information bill, and the MGs' scales."""
+        self._scales = []
+        for m in self.mgs:
+            refs = []
+            for k in range(self.config.k_steps):
+                pd, qd = m.mg.loads(k)
+                try:
+                    res = m.opf.solve(pd_mw=pd, qd_mvar=qd, soc_mwh=np.array(
+                        [0.5 * u.e_mwh for u in m.mg.bes]), ac_check=False)
+                    try:
+                        ac = ac_check(m.opf, res)
+                    except (GridoptError, ValueError, np.linalg.LinAlgError):
+                        ac = None
+                    refs.append(m.operator.reference(res, ac))
+                except GridoptError:
+                    refs.append(Reference(float("nan"), float("nan"), float("nan"),
+                                          float("nan")))
+            m.operator.set_references(refs)
+            costs = [r.cost for r in refs if np.isfinite(r.cost)]
+            c_base = float(np.mean(costs)) if costs else 1.0
+            d_base = float(np.mean([m.mg.loads(k)[0].sum() for k in range(m.mg.k_steps)]))
+            self._scales.append((max(abs(c_base), 1e-6), max(d_base, 1e-6)))
+        self._references_ready = True
 
     def calibrate(self, steps: int | None = None) -> None:
         """Algorithm 1's warm-up: clean steps under random (75 %) / zero (25 %) actions, then
@@ -282,15 +295,12 @@ class MicrogridClusterEnv(ParallelEnv):
                        for m in self.mgs}
             results = self._physics(actions, k, rng, attacks=False)
             for i, (m, res) in enumerate(zip(self.mgs, results)):
-                e = m.estimator.estimate(res["z"])
+                est, loads = self._estimate(m, res)
                 buffers[i].append(res["z"])
-                jvals[i].append(e.J)
+                jvals[i].append(est.J)
                 if m.kalman is not None:
-                    if not m.kalman_ready:
-                        m.kalman.reset(e.state)
-                        m.kalman_ready = True
-                    nis[i].append(m.kalman.step(res["z"], H=m.estimator.H,
-                                                z0=m.estimator.z0).nis)
+                    nis[i].append(self._kalman(m, res, est))
+                m.belief = m.operator.next_belief(k + 1, loads)
         for i, m in enumerate(self.mgs):
             m.detector.calibrate(np.array(buffers[i]), J=np.array(jvals[i]),
                                  nis=np.array(nis[i]) if m.kalman is not None else None)
@@ -354,7 +364,26 @@ class MicrogridClusterEnv(ParallelEnv):
                            "nan_replaced": replaced}
         return out, notes
 
-    # ------------------------------------------------------------------ physics (stages 1-6)
+    # ------------------------------------------------------------------ attacks
+    def _draw_bursts(self) -> None:
+        """Decide every MG's attack state for the coming step (its own random stream)."""
+        for m in self.mgs:
+            b = m.burst.step(self._attack_rng)
+            if b.active and b.step_in_burst == 0:
+                level = float(m.mg.forecast(self._k)[0].sum()) / m.mean_load
+                m.attack_sign = m.stealthy.draw_sign(level, 1.0, self._attack_rng)
+                m.attack_tie = m.stealthy.draw_tie(m.tie_capacity, self._attack_rng)
+            m.next_burst = b
+
+    def attack_preview(self) -> dict[str, bool]:
+        """Whether each MG is attacked in the coming step. Ground truth, for oracle
+        baselines only (:mod:`fedrl.env.policies`); a defender never sees it."""
+        return {m.mg.name: bool(m.next_burst.active) for m in self.mgs}
+
+    def _attacker_x(self, m: _MG) -> np.ndarray:
+        return m.knowledge.reactances(m.history)
+
+    # ------------------------------------------------------------------ physics (stages 1-5)
     def _physics(self, actions: dict[str, np.ndarray], k: int, rng: np.random.Generator,
                  *, attacks: bool) -> list[dict]:
         t_other = time.perf_counter()
@@ -376,35 +405,29 @@ class MicrogridClusterEnv(ParallelEnv):
         results = []
         self.timings["other"] += time.perf_counter() - t_other
         for m, (dx, bes_mw, _), iso, export in zip(self.mgs, parts, islanded, exports):
-            results.append(self._mg_physics(m, dx, bes_mw, iso, float(export), k, rng,
-                                            attacks=attacks,
+            burst = m.next_burst if attacks else _IDLE
+            results.append(self._mg_physics(m, dx, bes_mw, iso, float(export), k, rng, burst,
                                             gross=sum(abs(settled[(m.index, j)])
                                                       for j in m.neighbours)))
         return results
 
-    def _reference_cost(self, m: _MG, k: int) -> float:
-        """The no-MTD cost of step ``k`` (cached: it depends on the MG and the step only)."""
-        if k not in m.ref_cost:
-            pd, qd = m.mg.loads(k)
-            try:
-                ref = m.opf.solve(pd_mw=pd, qd_mvar=qd, soc_mwh=np.array(
-                    [0.5 * u.e_mwh for u in m.mg.bes]), ac_check=False)
-                m.ref_cost[k] = float(ref.objective)
-            except GridoptError:
-                m.ref_cost[k] = float("nan")
-        return m.ref_cost[k]
-
     def _mg_physics(self, m: _MG, dx: np.ndarray, bes_mw: np.ndarray, iso: bool,
-                    export: float, k: int, rng: np.random.Generator, *, attacks: bool,
+                    export: float, k: int, rng: np.random.Generator, burst: BurstState, *,
                     gross: float) -> dict:
         t0 = time.perf_counter()
-        pd, qd = m.mg.loads(k)
+        op = m.operator
+        base = m.net.base_mva
+        # the schedule the operator received: falsified over the tie channel during a burst
+        tie_mw = m.attack_sign * m.attack_tie if (burst.active and not iso) else 0.0
+        believed_export = export + tie_mw
+        pd_b = m.belief
+        qd_b = op.believed_q(pd_b)
         x = m.opf.reactances(dx)
         opf_failed, res = False, None
-        for attempt in ({"dx": dx, "bes_mw": bes_mw, "export_mw": export},
-                        {"dx": None, "bes_mw": None, "export_mw": 0.0}):
+        for attempt in ({"dx": dx, "bes_mw": bes_mw, "export_mw": believed_export},
+                        {"dx": None, "bes_mw": None, "export_mw": believed_export}):
             try:
-                res = m.opf.solve(pd_mw=pd, qd_mvar=qd, soc_mwh=m.soc, islanded=iso,
+                res = m.opf.solve(pd_mw=pd_b, qd_mvar=qd_b, soc_mwh=m.soc, islanded=iso,
                                   ac_check=False, **attempt)
                 break
             except GridoptError:
@@ -415,10 +438,18 @@ class MicrogridClusterEnv(ParallelEnv):
                 dx = np.zeros_like(dx)
         t1 = time.perf_counter()
         self.timings["opf"] += t1 - t0
+        # the physics: true loads (islanded: proportional shedding, shared mismatch)
+        pd_t, qd_t = m.mg.loads(k)
+        served, served_q, shed = pd_t, qd_t, np.zeros_like(pd_t)
+        checked = res
+        if res is not None and iso:
+            served, served_q, shed, pg = op.island_supply(res, pd_t, qd_t)
+            checked = dataclasses.replace(res, pg=pg)
         ac, fallback = None, True
         if res is not None:
             try:
-                ac = ac_check(m.opf, res, v0=m.v_warm)
+                ac = ac_check(m.opf, checked, v0=m.v_warm, pd_mw=served, qd_mvar=served_q,
+                              export_mw=export)
                 fallback = not ac.converged
                 m.v_warm = ac.v if not fallback else None
             except (GridoptError, ValueError, np.linalg.LinAlgError):
@@ -426,7 +457,7 @@ class MicrogridClusterEnv(ParallelEnv):
         t2 = time.perf_counter()
         self.timings["ac_check"] += t2 - t1
         if res is not None and ac is not None and not fallback:
-            v = ac.vm * np.exp(1j * np.deg2rad(ac.va_deg))
+            v = ac.v
         else:
             va = np.deg2rad(res.va_deg) if res is not None else np.zeros(m.net.n_bus)
             v = np.exp(1j * va)
@@ -434,29 +465,65 @@ class MicrogridClusterEnv(ParallelEnv):
         z_true = m.physics.h(v)
         z = z_true + rng.normal(size=m.meter.m) * m.meter.sigma
         m.history.push(x)
-        burst = m.burst.step(rng) if attacks else None
         c = np.zeros(m.meter.m)
-        if burst is not None and burst.active:
+        gamma = 0.0
+        if burst.active:
+            if burst.kind == "stealthy":
+                level = float(m.mg.forecast(k)[0].sum()) / m.mean_load
+                gamma = m.stealthy.within(m.attack_sign * m.stealthy.gamma(burst), level,
+                                          *m.level_range)
+            dp = LoadLevelAttack.injection_change(served / base, gamma, m.opf.boundary_index,
+                                                  tie_mw / base)
+            if iso and m.island_bus is not None:
+                # islanded, the phantom balance goes to the island's slack generator (a
+                # phantom import over an open breaker would give the attack away)
+                dp[m.island_bus] -= dp.sum() - dp[m.meter.model.ref]
+            if np.any(dp):
+                c = m.response.vector(dp, self._attacker_x(m))
             if burst.kind == "sparse":
-                c = m.sparse.vector(z_true, m.meter.sigma, rng)
-            else:
-                c = m.stealthy.dc_vector(self._attacker_H(m), m.meter.model.nonref,
-                                         m.net.n_bus, rng)
+                c = c + m.sparse.vector(z_true, m.meter.sigma, self._attack_rng)
         m.estimator.set_reactance(x)
         self.timings["estimation"] += time.perf_counter() - t2
         if res is not None:
             m.soc = np.clip(res.bes.soc_next_mwh, 0.0, m.e_mwh) if len(m.mg.bes) else m.soc
         return {"res": res, "ac": ac, "fallback": fallback, "opf_failed": opf_failed,
-                "z": z + c, "c": c, "burst": burst, "islanded": iso, "export": export,
-                "gross": gross, "x": x, "dx": dx, "pd": pd, "v": v}
+                "z": z + c, "z_true": z_true, "c": c, "burst": burst, "islanded": iso,
+                "export": export, "believed_export": believed_export, "tie_mw": tie_mw,
+                "gamma": gamma, "gross": gross, "x": x, "dx": dx, "pd_true": pd_t,
+                "served": served, "shed": shed, "believed": pd_b, "v": v,
+                "pg_checked": checked.pg if checked is not None else None}
 
-    def _attacker_H(self, m: _MG) -> np.ndarray:
-        """The DC Jacobian the attacker believes in (cached per configuration)."""
-        x_att = m.stealthy.knowledge.reactances(m.history)
-        key = x_att.tobytes()
-        if m.att_key != key:
-            m.att_H, m.att_key = m.meter.model.H(x_att).toarray(), key
-        return m.att_H
+    # ------------------------------------------------------------------ estimation (stage 6)
+    def _estimate(self, m: _MG, r: dict):
+        """WLS on the measurements and the loads it recovers.
+
+        The estimator is the DC model ``z = H(x) theta + z0``, with the DC approximation's
+        error at the current operating point, ``h(v) - H theta_v - z0``, subtracted from the
+        measurements (the ideal hot-start DC model of Stott et al. 2009, "DC power flow
+        revisited", at the true point). The residual then holds noise and attacks only, the
+        chi-squared law of clean data and the exposure theory of the audit are exact, and an
+        attack's effect on the estimate is ``H K c`` — as the MTD literature assumes and as an
+        AC estimator with a perfect network model would give to first order.
+        """
+        t0 = time.perf_counter()
+        est_ = m.estimator
+        th = np.angle(r["v"])
+        th = th - th[m.meter.model.ref] + m.va_ref
+        offset = r["z_true"] - (est_.Hs @ th[m.meter.model.nonref] + est_.z0)
+        est = est_.estimate(r["z"] - offset)
+        r["residual_rise"] = est_.residual_rise(r["c"]) if np.any(r["c"]) else 0.0
+        p_hat = (est_.Hs @ est.state + est_.z0 + offset)[m.inj_rows] * m.net.base_mva
+        bes = r["res"].bes.p_mw if r["res"] is not None and len(m.mg.bes) else None
+        loads = m.operator.estimated_loads(p_hat, r["pg_checked"], bes, r["islanded"])
+        r["offset"] = offset
+        self.timings["estimation"] += time.perf_counter() - t0
+        return est, loads
+
+    def _kalman(self, m: _MG, r: dict, est) -> float:
+        if not m.kalman_ready:
+            m.kalman.reset(est.state)
+            m.kalman_ready = True
+        return m.kalman.step(r["z"] - r["offset"], H=m.estimator.H, z0=m.estimator.z0).nis
 
     # ------------------------------------------------------------------ step
     def step(self, actions: dict):
@@ -467,26 +534,25 @@ class MicrogridClusterEnv(ParallelEnv):
         results = self._physics(acts, k, self._rng, attacks=True)
         obs, rewards, terms, truncs, infos = {}, {}, {}, {}, {}
         snaps = []
-        if self._base_scale is None:
-            self._base_scale = [self._scales(m) for m in self.mgs]
+        last = k + 1 >= self.config.k_steps
         for i, (m, r) in enumerate(zip(self.mgs, results)):
-            t0 = time.perf_counter()
-            est = m.estimator.estimate(r["z"])
-            nis = None
-            if m.kalman is not None:
-                if not m.kalman_ready:
-                    m.kalman.reset(est.state)
-                    m.kalman_ready = True
-                nis = m.kalman.step(r["z"], H=m.estimator.H, z0=m.estimator.z0).nis
+            est, loads = self._estimate(m, r)
+            nis = self._kalman(m, r, est) if m.kalman is not None else None
             t1 = time.perf_counter()
-            self.timings["estimation"] += t1 - t0
             verdict = m.detector.step(r["z"], J=est.J, nis=nis)
             m.eta = verdict.score
             t2 = time.perf_counter()
             self.timings["detector"] += t2 - t1
-            reward, terms_i, info = self._reward(m, r, verdict, k, self._base_scale[i])
+            bill = self._bill(m, r, k)
+            m.last_imbalance = bill.imbalance_mw
+            reward, info = self._reward(m, r, verdict, k, self._scales[i], bill, last)
             info.update(notes[m.mg.name])
             info["J"] = float(est.J)
+            info["belief_source"] = m.belief_source
+            # the loads of the next step: the estimate, unless it was flagged
+            if not last:
+                m.belief = m.operator.next_belief(k + 1, None if verdict.flag else loads)
+                m.belief_source = "forecast" if verdict.flag else "estimate"
             name = m.mg.name
             rewards[name] = reward
             infos[name] = info
@@ -503,25 +569,34 @@ class MicrogridClusterEnv(ParallelEnv):
         if done:
             self.tracker.close(self._k)
             self.agents = []
+        else:
+            self._draw_bursts()
         return obs, rewards, terms, truncs, infos
 
-    def _scales(self, m: _MG) -> tuple[float, float]:
-        costs = [self._reference_cost(m, k) for k in range(0, self.config.k_steps, 6)]
-        costs = [c for c in costs if np.isfinite(c)]
-        c_base = float(np.mean(costs)) if costs else 1.0
-        d_base = float(np.mean((m.mg.load_scale * m.net.case.bus[:, idx.PD]).sum(axis=1)))
-        return max(abs(c_base), 1e-6), max(d_base, 1e-6)
+    def _bill(self, m: _MG, r: dict, k: int):
+        res = r["res"]
+        ref = m.operator.references[k]
+        if res is None:
+            return None
+        served = float(np.sum(r["served"]))
+        planned = float(np.sum(r["believed"])) - float(res.shed_total_mw)
+        guess = served - planned + (r["export"] - r["believed_export"])
+        losses = ref.losses_mw if np.isfinite(ref.losses_mw) else 0.0
+        return m.operator.settle(res, r["ac"], islanded=r["islanded"],
+                                 pg_mw=r["pg_checked"], imbalance_guess_mw=guess,
+                                 losses_guess_mw=losses, shed_mw=float(np.sum(r["shed"])))
 
-    def _reward(self, m: _MG, r: dict, verdict, k: int, scale: tuple[float, float]):
-        w = self.config.reward
+    def _reward(self, m: _MG, r: dict, verdict, k: int, scale: tuple[float, float], bill,
+                last: bool):
+        w: RewardWeights = self.config.reward
         c_base, d_base = scale
-        res, ac = r["res"], r["ac"]
-        attack_on = bool(np.any(r["c"] != 0))
+        ac = r["ac"]
+        attack_on = bool(r["burst"].active)
         failed = r["opf_failed"] or r["fallback"]
-        cost = float(res.objective) if res is not None else 2.0 * c_base
-        ref = self._reference_cost(m, k)
+        ref = m.operator.references[k].cost
+        cost = bill.cost if bill is not None else 2.0 * c_base
         delta = cost - ref if np.isfinite(ref) else 0.0
-        shed = float(res.shed_total_mw) if res is not None else 0.0
+        shed = float(np.sum(r["shed"]))
         n_v = n_ol = 0
         sev, losses = 0.0, 0.0
         vm_min = vm_max = 1.0
@@ -532,6 +607,12 @@ class MicrogridClusterEnv(ParallelEnv):
             losses = float(ac.losses_mw)
             vm_min, vm_max = float(ac.vm_min), float(ac.vm_max)
         psi = float(np.mean(np.abs(r["dx"]) / m.dx_max)) if m.dx_max.size else 0.0
+        stored = 0.0
+        if last and m.e_mwh.size:
+            # the energy left (or missing) against the episode's start, at the mean import
+            # price, in the cost term's units ($ over a step's length)
+            value = m.operator.energy_price * float(np.sum(m.soc - m.soc0))
+            stored = w.w_storage * w.w_cost * value / (c_base * self.cluster.dt_h)
         terms = {
             "base": w.r_base,
             "cost": -w.w_cost * delta / c_base,
@@ -545,25 +626,32 @@ class MicrogridClusterEnv(ParallelEnv):
             "detection": w.b_det * float(verdict.flag and attack_on),
             "false_alarm": -w.p_fa * float(verdict.flag and not attack_on),
             "failure": -w.w_fail * float(failed),
+            "storage": stored,
         }
         reward = float(sum(terms.values()))
         burst = r["burst"]
         info = {
             "step": k, "attack": {"active": attack_on,
-                                  "kind": burst.kind if burst is not None and burst.active
-                                  else None,
-                                  "burst_id": burst.burst_id if burst is not None else -1},
+                                  "kind": burst.kind if burst.active else None,
+                                  "burst_id": burst.burst_id if burst.active else -1,
+                                  "gamma": float(r["gamma"]), "tie_mw": float(r["tie_mw"]),
+                                  "residual_rise": float(r["residual_rise"])},
             "detector": {"flag": bool(verdict.flag), "votes": verdict.votes,
                          "score": float(verdict.score), "stats": verdict.stats},
             "cost": cost, "reference_cost": ref, "delta_cost": delta, "shed_mw": shed,
+            "imbalance_mw": bill.imbalance_mw if bill is not None else 0.0,
+            "imbalance_cost": bill.imbalance_cost if bill is not None else 0.0,
+            "load_mw": float(np.sum(r["pd_true"])),
+            "believed_load_mw": float(np.sum(r["believed"])),
+            "believed_export_mw": float(r["believed_export"]),
             "violations": {"voltage": n_v, "overload": n_ol, "overload_severity": sev},
             "vm_min": vm_min, "vm_max": vm_max, "losses_mw": losses,
             "islanded": bool(r["islanded"]), "hold": m.islanding.hold,
             "export_mw": r["export"], "soc_mwh": m.soc.tolist(),
             "ac_fallback": bool(r["fallback"]), "opf_failed": bool(r["opf_failed"]),
-            "reward_terms": terms,
+            "mtd_effort": psi, "reward_terms": terms,
         }
-        return reward, terms, info
+        return reward, info
 
     def _observe(self, i: int, m: _MG, r: dict, step: int) -> np.ndarray:
         res, ac = r["res"], r["ac"]
@@ -572,23 +660,30 @@ class MicrogridClusterEnv(ParallelEnv):
         bes = res.bes.p_mw if (res is not None and len(m.mg.bes)) else np.zeros(len(m.mg.bes))
         effort = float(np.mean(np.abs(r["dx"]) / m.dx_max)) if m.dx_max.size else 0.0
         return self._features[i].build(ObsInputs(
-            vm=vm, pg_mw=pg, pd_mw=m.mg.loads(step)[0], soc_frac=m.soc / m.e_mwh,
+            vm=vm, pg_mw=pg, pd_mw=m.belief, soc_frac=m.soc / m.e_mwh,
             bes_mw=bes, eta=m.eta, islanded=r["islanded"], hold=m.islanding.hold,
-            export_mw=r["export"], gross_tie_mw=r["gross"], step=step, mtd_effort=effort))
+            export_mw=r["export"], gross_tie_mw=r["gross"], step=step, mtd_effort=effort,
+            imbalance_mw=m.last_imbalance))
 
     def _snapshot(self, r: dict, info: dict, k: int) -> Snapshot:
-        res, ac = r["res"], r["ac"]
+        ac = r["ac"]
         vm = ac.vm if (ac is not None and not r["fallback"]) else np.ones(1)
+        gen = r["pg_checked"]
         return Snapshot(step=k, islanded=bool(r["islanded"]), attack=info["attack"]["active"],
                         cost=info["cost"], shed_mw=info["shed_mw"], vm_min=float(vm.min()),
                         vm_mean=float(vm.mean()), vm_max=float(vm.max()),
-                        generation_mw=float(res.pg.sum()) if res is not None else 0.0,
-                        load_mw=float(r["pd"].sum()), export_mw=r["export"],
+                        generation_mw=float(gen.sum()) if gen is not None else 0.0,
+                        load_mw=float(np.sum(r["served"])), export_mw=r["export"],
                         losses_mw=info["losses_mw"])
 
     # ------------------------------------------------------------------ reporting
     def islanding_statistics(self) -> dict:
+        """``tab:island_real`` over every episode since the environment was built (or since
+        :meth:`reset_islanding_statistics`), events still open counted up to now."""
         return self.tracker.statistics()
+
+    def reset_islanding_statistics(self) -> None:
+        self.tracker.clear()
 
     def describe(self) -> dict:
         """Devices and spaces of every MG (for logs and the README)."""

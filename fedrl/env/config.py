@@ -1,0 +1,139 @@
+"""What a cluster environment is built from: :class:`EnvConfig` and the reward weights.
+
+The defaults are the paper's where it gives a value (``tau_iso``, ``T_iso_min``, ``p_atk``,
+the burst lengths, the warm-up, the voltage band) and documented choices elsewhere; every
+field can be overridden through ``make_env(preset, seed, **overrides)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from detection import DetectorConfig, Knowledge
+
+
+@dataclass
+class RewardWeights:
+    """Weights of ``eq:reward``. Costs, losses and shedding enter relative to the MG's own
+    scale (``C_base`` its mean no-MTD cost, ``D_base`` its mean load), so that one unit of
+    reward means the same in every microgrid; the detection bonus ``b_det = 1`` is the unit.
+
+    Why each weight is what it is:
+
+    * ``w_cost = 10``: a 10 % cost increase costs as much as a detection earns. Undetected
+      attacks cost through the imbalance settlement (tens of percent of the cost per step),
+      the MTD redispatch and losses a few percent: the cost term is what makes an attack
+      matter and what makes MTD's own price visible.
+    * ``w_volt = 0.05`` per bus outside the band, ``w_ol = 0.1`` per overloaded branch and
+      ``w_ol_sev = 1`` per 100 % of summed excess loading: security violations the AC check
+      finds, small per element so that a case's standing violations (case30's branch 10 runs
+      above its MVA rating at the peak) do not swamp the signal.
+    * ``w_loss = 1`` x losses / load: 3 % losses cost 0.03 (losses are already in the cost
+      through the import; this term only keeps the paper's).
+    * ``w_mtd = 0.2`` x mean ``|dx| / dx_max``: the D-FACTS devices' wear and the operator's
+      reluctance to move its network. Full effort on every step costs 0.2 a step, a fifth of
+      the base reward: MTD on clean steps is clearly a loss, so a policy has to learn when to
+      move the network.
+    * ``w_shed = 20`` x shed / load: shedding 5 % of the load costs 1. Shedding happens only
+      islanded at the peak (local generation covers 90 % of the peak load), so this is the
+      price of islanding at the wrong hour.
+    * ``w_iso = 0.5`` per islanded step: the breaker operation, the lost tie exchange and the
+      exposure of running alone, on top of the costlier local generation that the cost term
+      already counts. Islanding through a whole burst (4-8 steps) costs 2-4, less than the tie
+      falsification it stops costs connected, more than a clean step's worth.
+    * ``b_det = 1``, ``p_fa = 0.5``: the paper's detection bonus and false-alarm penalty. A
+      false alarm also costs through the forecast fallback (a worse load picture than the
+      state estimate).
+    * ``w_fail = 2``: an OPF failure or an AC-check fallback (ours; the paper has no term).
+    * ``w_storage = 1``: the energy left in the batteries at the end of an episode, priced at
+      the MG's mean import price, enters in the cost term's units (x ``w_cost``), so that
+      draining the batteries on the last steps earns nothing.
+    """
+
+    r_base: float = 1.0
+    w_cost: float = 10.0        # x Delta C / C_base
+    w_volt: float = 0.05        # x buses outside the voltage band
+    w_ol: float = 0.1           # x branches above 100 % loading
+    w_ol_sev: float = 1.0       # x sum of (loading - 100 %) / 100 %
+    w_loss: float = 1.0         # x losses / D_base
+    w_mtd: float = 0.2          # x mean |dx| / dx_max
+    w_shed: float = 20.0        # x shed / D_base
+    w_iso: float = 0.5          # x islanded
+    b_det: float = 1.0          # detection of an active attack
+    p_fa: float = 0.5           # false alarm
+    w_fail: float = 2.0         # OPF failure or AC-check fallback (our addition)
+    w_storage: float = 1.0      # terminal stored-energy value, in units of the cost term
+
+
+def default_detector() -> DetectorConfig:
+    """The paper's four statistics (2 votes of 4) with the chi-squared residual test beside
+    them as a solo alarm: Algorithm 1 calibrates a chi-squared threshold, and the residual
+    test is where D-FACTS moving-target defence acts (a stealthy attack stays below the four
+    raw-measurement statistics by construction)."""
+    return DetectorConfig(tests=("magnitude", "mahalanobis", "autoencoder", "cusum", "chi2"),
+                          tau_vote=2, solo=("chi2",))
+
+
+@dataclass
+class EnvConfig:
+    """Everything an environment is built from; the defaults are the paper's where it says."""
+
+    preset: str = "ieee30"
+    seed: int = 0
+    k_steps: int = 48
+    tau_iso: float = 0.5
+    t_iso_min: int = 4
+    # attacks (eq:fdi): bursts, their kinds and what the attacker knows
+    p_atk: float = 0.45
+    l_min: int = 3
+    l_max: int = 8
+    attack_kinds: dict = field(default_factory=lambda: {"sparse": 0.5, "stealthy": 0.5})
+    knowledge: str = "base"
+    # the stealthy load-level attack (detection.LoadLevelAttack): the largest believed-load
+    # change as a fraction of the load, its ramp, its direction rule, and the tie-schedule
+    # falsification as a fraction of one tie's capacity ((0, 0) switches it off); None takes
+    # the preset's stealth budget (ieee30: 15 % and 0.5-1 tie; ieee118: 5 % and 0.25-0.5)
+    attack_tau: float | None = None
+    attack_ramp: int = 3
+    attack_sign: str = "toward_mean"
+    tie_attack: tuple[float, float] | None = None
+    # the sparse attack: a fraction of the channels, each moved by a fraction of its reading
+    sparse_rho: float = 0.1
+    sparse_magnitude: tuple[float, float] = (0.02, 0.06)
+    # meters: accurate to a fraction of their nominal reading, with a floor (p.u.); sigma,
+    # when given, overrides both with one standard deviation for every channel (p.u.)
+    meter_accuracy: float = 0.01
+    meter_floor: float = 0.002
+    sigma: float | None = None
+    detector: DetectorConfig = field(default_factory=default_detector)
+    warmup_steps: int | None = None
+    warmup_random_fraction: float = 0.75
+    reward: RewardWeights = field(default_factory=RewardWeights)
+    nan_actions: str = "raise"          # or "replace": NaN/Inf become 0 and the step is flagged
+    # Clarabel: in the environment the set-points jump every step, which defeats OSQP's warm
+    # start (measured on ieee30: median 0.9 ms and worst 2 ms against 2 ms and 96 ms)
+    opf_solver: str | None = "CLARABEL"
+    calibration: str | dict | None = None
+    # loads (gridopt.microgrid.preset): forecast error AR(1), per-MG load mix, local supply
+    load_noise: float = 0.05
+    load_ar: float = 0.9
+    load_mix: float = 0.3
+    local_capacity: float = 0.9
+    # the real-time imbalance price, as a multiple of the MG's mean marginal import price
+    imbalance_price_ratio: float = 3.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.reward, dict):
+            self.reward = RewardWeights(**self.reward)
+        if isinstance(self.detector, dict):
+            self.detector = DetectorConfig(**self.detector)
+        if self.nan_actions not in ("raise", "replace"):
+            raise ValueError("nan_actions must be 'raise' or 'replace'")
+        Knowledge.parse(self.knowledge)
+        if self.imbalance_price_ratio < 0:
+            raise ValueError("imbalance_price_ratio must be >= 0")
+        if self.sigma is not None and not self.sigma > 0:
+            raise ValueError("sigma must be positive")
+        if self.tie_attack is not None:
+            self.tie_attack = tuple(self.tie_attack)
+        self.sparse_magnitude = tuple(self.sparse_magnitude)
