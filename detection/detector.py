@@ -110,11 +110,15 @@ def train_autoencoder(U: np.ndarray, hidden: tuple[int, int], epochs: int, lr: f
     import torch
 
     gen = torch.Generator().manual_seed(seed)
-    torch.manual_seed(seed)
     m = U.shape[1]
     h1, h2 = hidden
-    layers = [torch.nn.Linear(m, h1), torch.nn.Tanh(), torch.nn.Linear(h1, h2), torch.nn.Tanh(),
-              torch.nn.Linear(h2, h1), torch.nn.Tanh(), torch.nn.Linear(h1, m)]
+    # the layers' initial weights come from torch's global stream: seed it inside fork_rng so
+    # that calibrating a detector never changes the caller's torch random state
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        layers = [torch.nn.Linear(m, h1), torch.nn.Tanh(), torch.nn.Linear(h1, h2),
+                  torch.nn.Tanh(), torch.nn.Linear(h2, h1), torch.nn.Tanh(),
+                  torch.nn.Linear(h1, m)]
     net = torch.nn.Sequential(*layers).double()
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     data = torch.as_tensor(U, dtype=torch.float64)

@@ -135,6 +135,13 @@ class DCStateEstimator:
         self._x_key = key
         self.factorizations += 1
 
+    def __setstate__(self, state: dict) -> None:
+        # _HsT is a view on Hs's arrays (set_reactance refills Hs in place); a copy must get
+        # a view on its own Hs, not a copy of the original's transpose
+        self.__dict__.update(state)
+        if getattr(self, "Hs", None) is not None:
+            self._HsT = self.Hs.T
+
     def reset_cache(self) -> None:
         """Forget the estimator matrix (so that the first estimate of an episode takes the
         same path whatever ran before: bit-for-bit reproducible episodes)."""

@@ -114,3 +114,62 @@ def plot_simulation(log: list[dict], agents: list[str], v_band: tuple[float, flo
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
+
+
+def plot_training_curves(rows: list[dict], path: str | Path, title: str = "") -> Path:
+    """Episodic reward, stealthy burst recall and FPR per round and MG (``fig:detrate_quality``
+    style), from a run's metrics rows."""
+    plt = _pyplot()
+    rounds = np.array([r["round"] for r in rows])
+    agents = list(rows[0]["clients"]) if rows else []
+    figs = [("episodic_reward", "episodic reward"),
+            ("stealthy_burst_recall", "stealthy burst recall"),
+            ("sparse_burst_recall", "sparse burst recall"), ("fpr", "false-positive rate")]
+    fig, axes = plt.subplots(len(figs), 1, figsize=(10, 2.6 * len(figs)), sharex=True,
+                             constrained_layout=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, (key, label) in zip(axes, figs):
+        for i, a in enumerate(agents):
+            y = np.array([r["clients"][a].get(key, np.nan) for r in rows], float)
+            ax.plot(rounds, y, color=colors[i % len(colors)], lw=0.8, alpha=0.45,
+                    label=a if y.size < 5 else None)
+            if y.size >= 5:
+                k = min(10, y.size)
+                smooth = np.convolve(np.nan_to_num(y, nan=np.nanmean(y)), np.ones(k) / k,
+                                     mode="valid")
+                ax.plot(rounds[k - 1:], smooth, color=colors[i % len(colors)], lw=1.6,
+                        label=a)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    if agents:
+        axes[0].legend(fontsize=8, ncol=len(agents), loc="lower right")
+    axes[-1].set_xlabel("federation round")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    out = Path(path)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def plot_evaluation(result: dict, path: str | Path) -> Path:
+    """The evaluated policies side by side: reward, stealthy and sparse burst recall, FPR."""
+    plt = _pyplot()
+    pols = list(result["policies"])
+    figs = [("mean_reward", "mean reward"), ("stealthy_burst_recall", "stealthy burst recall"),
+            ("sparse_burst_recall", "sparse burst recall"), ("mean_fpr", "FPR"),
+            ("delta_cost_pct", "cost increment (%)")]
+    fig, axes = plt.subplots(1, len(figs), figsize=(3.2 * len(figs), 3.4),
+                             constrained_layout=True)
+    for ax, (key, label) in zip(axes, figs):
+        vals = [result["policies"][p].get(key, np.nan) for p in pols]
+        ax.bar(range(len(pols)), vals, color=["tab:red" if p == "trained" else "tab:blue"
+                                              for p in pols])
+        ax.set_xticks(range(len(pols)), pols, rotation=45, ha="right", fontsize=8)
+        ax.set_title(label, fontsize=9)
+        ax.axhline(0, color="k", lw=0.6)
+    fig.suptitle(f"{result['preset']}, {result['episodes']} held-out episodes", fontsize=10)
+    out = Path(path)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

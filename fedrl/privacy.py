@@ -65,19 +65,22 @@ class PrivacyAccountant:
         self.rounds = 0
         self.edge_order = False
 
-    def step(self, sigma: float, c: float, rounds: int = 1) -> None:
-        """Account ``rounds`` rounds of the Gaussian mechanism with noise ``sigma``, clip ``C``
-        (every client participates: sample rate 1)."""
-        if sigma <= 0:
-            raise ValueError("sigma must be positive for a finite privacy guarantee")
-        if c <= 0 or rounds < 1:
-            raise ValueError("need C > 0 and rounds >= 1")
+    def step(self, sigma: float, c: float, rounds: int = 1, sample_rate: float = 1.0) -> None:
+        """Account ``rounds`` rounds of the Gaussian mechanism with noise ``sigma``, clip ``C``;
+        ``sample_rate`` is the probability that a client takes part in a round (1: every
+        client every round; below 1 the subsampled mechanism's amplification applies)."""
+        if not (np.isfinite(sigma) and sigma > 0):
+            raise ValueError("sigma must be positive and finite for a finite privacy guarantee")
+        if not (np.isfinite(c) and c > 0) or rounds < 1:
+            raise ValueError("need a finite C > 0 and rounds >= 1")
+        if not 0 < sample_rate <= 1:
+            raise ValueError(f"sample_rate must be in (0, 1], got {sample_rate}")
         z = sigma / c
         hist = self._acc.history
-        if hist and hist[-1][0] == z and hist[-1][1] == 1.0:
-            hist[-1] = (z, 1.0, hist[-1][2] + rounds)
+        if hist and hist[-1][0] == z and hist[-1][1] == sample_rate:
+            hist[-1] = (z, sample_rate, hist[-1][2] + rounds)
         else:
-            hist.append((z, 1.0, rounds))
+            hist.append((z, sample_rate, rounds))
         self.rounds += rounds
 
     def epsilon(self, delta: float) -> float:

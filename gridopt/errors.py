@@ -49,8 +49,19 @@ class OPFInfeasibleError(OPFError):
 
 
 class OPFSolverError(OPFError):
-    """The solver failed (numerical trouble, iteration limit) without an infeasibility proof."""
+    """The solver failed (numerical trouble, iteration limit, a non-finite answer, an exception
+    inside the solver library) without an infeasibility proof."""
 
     def __init__(self, message: str, *, status: str) -> None:
         self.status = status
+        super().__init__(message)
+
+
+class OPFTooLargeError(OPFError):
+    """Building the OPF would need more memory than the limit allows (estimated before the
+    build; ``estimate_bytes`` and ``limit_bytes`` say by how much), or the build ran out of
+    memory."""
+
+    def __init__(self, message: str, *, estimate_bytes: float, limit_bytes: float) -> None:
+        self.estimate_bytes, self.limit_bytes = estimate_bytes, limit_bytes
         super().__init__(message)

@@ -7,7 +7,8 @@ pattern, the fixed-pattern LU of :mod:`gridopt.fastlu`, the polar update — wit
 compiled code. It stops where the Python loop would need SuperLU: a refused pivot, or a step
 that does not reduce the mismatch. It then returns the last accepted iterate with
 ``NEEDS_PIVOTING`` and the caller finishes with partial pivoting, so results never depend on
-the shortcut.
+the shortcut. A start whose mismatch is not finite returns ``NOT_FINITE`` at once; nothing in
+the loop raises (a zero voltage magnitude gives a zero Jacobian column, a refused pivot).
 """
 
 from __future__ import annotations
@@ -73,14 +74,18 @@ if AVAILABLE:
                 r, c = y_rows[k], y_indices[k]
                 s = v[r] * np.conj(y_data[k] * v[c])
                 dva = -1j * s
-                dvm = s / abs(v[c])
+                m = abs(v[c])
+                # a zero magnitude (VM = 0 or VG = 0 in the data) makes the Jacobian singular:
+                # its pivot is refused below and the caller reports non-convergence
+                dvm = s / m if m > 0.0 else 0j
                 src[k], src[nnz + k] = dva.real, dvm.real
                 src[2 * nnz + k], src[3 * nnz + k] = dva.imag, dvm.imag
             for i in range(nb):
                 k = diag[i]
                 vi = np.conj(ibus[i])
                 dva = 1j * v[i] * vi
-                dvm = vi * v[i] / abs(v[i])
+                m = abs(v[i])
+                dvm = vi * v[i] / m if m > 0.0 else 0j
                 src[k] += dva.real
                 src[nnz + k] += dvm.real
                 src[2 * nnz + k] += dva.imag

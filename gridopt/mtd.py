@@ -71,6 +71,13 @@ class InjectionResponse:
         self.net = model.net
         self._key: bytes | None = None
 
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()       # SuperLU factors do not pickle: refactor on use
+        state.pop("_lu", None)
+        state.pop("_H", None)
+        state["_key"] = None
+        return state
+
     def _factor(self, x: np.ndarray | None) -> None:
         key = b"" if x is None else np.asarray(x, float).tobytes()
         if key == self._key:

@@ -14,15 +14,21 @@ line charging ``b``, complex tap ``t = ratio * exp(j*shift)`` on the from side.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from gridopt import idx
 from gridopt.cases.case import Case
 from gridopt.errors import CaseDataError, NetworkError
 from gridopt.sparse_util import FixedPattern
+
+# MATPOWER's OPF ignores branch ratings at or above 1e10 MVA (opf_setup); so do ours, and so
+# does an infinite rating (MATPOWER's 0 = unlimited)
+RATE_UNLIMITED_MVA = 1e10
 
 
 @dataclass(frozen=True)
@@ -57,6 +63,7 @@ class Network:
     """In-service elements of a case, their incidence matrices and fixed sparsity patterns."""
 
     def __init__(self, case: Case) -> None:
+        case.validate()          # the arrays may have been changed since the case was read
         self.case = case
         self.base_mva = float(case.base_mva)
         bus, gen, br = case.bus, case.gen, case.branch
@@ -92,7 +99,9 @@ class Network:
         self.shift_rad = np.deg2rad(on[:, idx.SHIFT])
         self.tap_ratio = ratio
         self.tap = ratio * np.exp(1j * self.shift_rad)
-        self.rate_a = on[:, idx.RATE_A] / self.base_mva      # 0 means unlimited (MATPOWER)
+        rate = on[:, idx.RATE_A]
+        # p.u.; 0 means unlimited (MATPOWER), and so do Inf and ratings >= 1e10 MVA
+        self.rate_a = np.where(rate < RATE_UNLIMITED_MVA, rate, 0.0) / self.base_mva
         self.angmin = np.deg2rad(on[:, idx.ANGMIN])
         self.angmax = np.deg2rad(on[:, idx.ANGMAX])
         self.ysh = (bus[:, idx.GS] + 1j * bus[:, idx.BS]) / self.base_mva
@@ -103,7 +112,65 @@ class Network:
         self.Ct = sp.csr_matrix((np.ones(nl), (rows, self.t)), shape=(nl, nb))
         self.Cg = sp.csr_matrix((np.ones(ng), (self.gen_bus, np.arange(ng))), shape=(nb, ng))
         self.bus_types = bus_types(self.types, self.gen_bus)
+        self._check_per_unit()
         self._build_patterns()
+
+    def _check_per_unit(self) -> None:
+        """Everything the physics uses must stay finite once converted to per unit (a valid
+        case can still overflow: PD = 1e308 MW on baseMVA = 0.01, a tap ratio of 1e-300)."""
+        case, base = self.case, self.base_mva
+        checks = [("bus", np.arange(self.n_bus), case.bus, col, name) for col, name in
+                  ((idx.PD, "PD"), (idx.QD, "QD"), (idx.GS, "GS"), (idx.BS, "BS"))]
+        checks += [("gen", self.gen_rows, case.gen, col, name) for col, name in
+                   ((idx.PG, "PG"), (idx.QG, "QG"))]
+        for matrix, rows, data, col, name in checks:
+            with np.errstate(over="ignore"):
+                bad = ~np.isfinite(data[rows, col] / base)
+            if bad.any():
+                r = int(rows[np.flatnonzero(bad)[0]])
+                case._fail(matrix, r, name, f"{data[r, col]:g} is not finite in per unit "
+                           f"(divided by baseMVA = {base:g})")
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+            y = np.vstack(self.branch_admittances())
+        bad = ~np.all(np.isfinite(y), axis=0)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            r = int(self.branch_rows[k])
+            b = case.branch[r]
+            with np.errstate(all="ignore"):
+                series_ok = np.isfinite(1.0 / (self.r[k] + 1j * self.x0[k]))
+            case._fail("branch", r, "TAP" if series_ok else "BR_X",
+                       f"the branch admittance is not finite (r = {b[idx.BR_R]:g}, x = "
+                       f"{b[idx.BR_X]:g}, b = {b[idx.BR_B]:g}, tap = {b[idx.TAP]:g}): "
+                       f"{'tap ratio' if series_ok else 'impedance'} out of range")
+
+    @functools.cached_property
+    def islands(self) -> tuple[int, np.ndarray]:
+        """``(count, label per bus)``: the connected components of the buses that are not
+        isolated (BUS_TYPE 4) over in-service branches; isolated buses get label -1."""
+        live = np.flatnonzero(self.types != idx.NONE)
+        pos = np.full(self.n_bus, -1)
+        pos[live] = np.arange(live.size)
+        g = sp.csr_matrix((np.ones(self.n_branch), (pos[self.f], pos[self.t])),
+                          shape=(live.size, live.size))
+        count, lab = connected_components(g, directed=False)
+        labels = np.full(self.n_bus, -1)
+        labels[live] = lab
+        return int(count), labels
+
+    def unreferenced_islands(self, ref: np.ndarray | None = None) -> list[np.ndarray]:
+        """Bus indices of every island without a reference bus (``ref``: default the
+        network's reference buses; that answer is cached)."""
+        if ref is None:
+            return self._unreferenced
+        count, labels = self.islands
+        has_ref = np.zeros(count, bool)
+        has_ref[labels[ref][labels[ref] >= 0]] = True
+        return [np.flatnonzero(labels == k) for k in np.flatnonzero(~has_ref)]
+
+    @functools.cached_property
+    def _unreferenced(self) -> list[np.ndarray]:
+        return self.unreferenced_islands(self.bus_types.ref)
 
     # ------------------------------------------------------------------ index helpers
     def branch_positions(self, case_rows: np.ndarray | list[int]) -> np.ndarray:

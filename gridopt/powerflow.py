@@ -6,7 +6,12 @@ power-flow Jacobian and a gather index that fills its value array straight from 
 vector operations and one sparse LU. :func:`run_ac_pf` adds MATPOWER's ``runpf`` semantics
 (start from the case's voltages, generator set-points, optional Q-limit enforcement, the slack
 taking the losses) and returns a :class:`PowerFlowResult`. Non-convergence is a result
-(``converged=False`` with the final mismatch), never an exception.
+(``converged=False`` with the final mismatch), never an exception: a singular Jacobian (a zero
+voltage magnitude, an island without a reference) or an iterate that overflows ends the
+iterations with the last finite iterate (mismatch ``inf`` if even the start's is not finite).
+:func:`run_dc_pf` is MATPOWER's ``dcpf`` with every reference bus fixed; a system it cannot
+solve (an island without a reference bus, an overflow) raises
+:class:`~gridopt.errors.NetworkError` rather than returning NaN.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import scipy.sparse.linalg as spla
 
 from gridopt import fastnewton, idx
 from gridopt.cases.case import Case
+from gridopt.errors import NetworkError
 from gridopt.fastlu import AVAILABLE as FAST_LU
 from gridopt.fastlu import PIVOT_RTOL, FixedPatternLU
 from gridopt.network import BusTypes, Network, bus_types
@@ -73,13 +79,17 @@ class NewtonRaphson:
     def jacobian_values(self, ybus: sp.csr_matrix, v: np.ndarray, ibus: np.ndarray) -> np.ndarray:
         """Values of the Jacobian at ``v`` in the fixed CSC order."""
         r, c, y = self.net.ybus_rows, self.net.ybus_cols, ybus.data
+        vabs = np.abs(v)
+        # 1/|V|, 0 at a zero magnitude (its dS/dVm column is then 0: a singular Jacobian,
+        # reported as non-convergence, as MATPOWER's would be, not a division by zero)
+        inv = np.divide(1.0, vabs, out=np.zeros(vabs.size), where=vabs > 0)
         a = v[r] * np.conj(y * v[c])
         dva = -1j * a
-        dvm = a / np.abs(v[c])
+        dvm = a * inv[c]
         d = self.net.ybus_diag
         vi = np.conj(ibus)
         dva[d] += 1j * v * vi
-        dvm[d] += vi * v / np.abs(v)
+        dvm[d] += vi * v * inv
         return np.concatenate([dva.real, dvm.real, dva.imag, dvm.imag])[self._gather]
 
     def jacobian(self, ybus: sp.csr_matrix, v: np.ndarray, ibus: np.ndarray) -> sp.csc_matrix:
@@ -100,9 +110,10 @@ class NewtonRaphson:
         """Iterate from ``v0`` until ``max|mismatch| <= tol`` (p.u.).
 
         Returns ``(V, converged, iterations, final mismatch)``. A singular Jacobian or a
-        non-finite iterate ends the loop unconverged. A step taken with the diagonal-pivot LU
-        that fails to reduce the mismatch is recomputed with SuperLU's partial pivoting (a
-        guard against an inaccurate factorisation near voltage collapse).
+        non-finite iterate ends the loop unconverged, with the last finite iterate and its
+        mismatch (``inf`` if even the start's mismatch is not finite). A step taken with the
+        diagonal-pivot LU that fails to reduce the mismatch is recomputed with SuperLU's
+        partial pivoting (a guard against an inaccurate factorisation near voltage collapse).
         """
         v = v0.astype(complex).copy()
         if self.lu is not None and self.compiled_loop and fastnewton.newton is not None:
@@ -115,7 +126,7 @@ class NewtonRaphson:
             if status == fastnewton.DONE:
                 return v, norm <= tol, it, norm
             if status == fastnewton.NOT_FINITE:
-                return v, False, it, norm
+                return v, False, it, np.inf
             # a refused pivot or a step that did not help: finish with partial pivoting
             return self._iterate(ybus, sbus, v, tol, max_iter, it, pivot_first=True)
         return self._iterate(ybus, sbus, v, tol, max_iter, 0)
@@ -133,7 +144,10 @@ class NewtonRaphson:
             f = np.concatenate([mis.real[pvpq], mis.imag[pq]])
             return ibus, f, (float(np.max(np.abs(f))) if f.size else 0.0)
 
-        ibus, f, norm = mismatch(v)
+        with np.errstate(all="ignore"):
+            ibus, f, norm = mismatch(v)
+        if not np.isfinite(norm):
+            return v, False, it, np.inf
         while norm > tol and it < max_iter:
             it += 1
             vals = self.jacobian_values(ybus, v, ibus)
@@ -146,13 +160,14 @@ class NewtonRaphson:
                 va_new, vm_new = va.copy(), vm.copy()
                 va_new[pvpq] += dx[:npvpq]
                 vm_new[pq] += dx[npvpq:]
-                v_new = vm_new * np.exp(1j * va_new)
-                ibus_new, f_new, norm_new = mismatch(v_new)
+                with np.errstate(all="ignore"):
+                    v_new = vm_new * np.exp(1j * va_new)
+                    ibus_new, f_new, norm_new = mismatch(v_new)
                 if pivoting or self.lu is None or norm_new < norm:
                     break
-            va, vm, v, ibus, f, norm = va_new, vm_new, v_new, ibus_new, f_new, norm_new
-            if not np.isfinite(norm):
+            if not np.isfinite(norm_new):     # overflow: keep the last finite iterate
                 return v, False, it, norm
+            va, vm, v, ibus, f, norm = va_new, vm_new, v_new, ibus_new, f_new, norm_new
         return v, norm <= tol, it, norm
 
 
@@ -403,33 +418,60 @@ class DCPowerFlowResult:
 
 def run_dc_pf(case: Case | Network, *, x: np.ndarray | None = None,
               pg: np.ndarray | None = None, pd: np.ndarray | None = None) -> DCPowerFlowResult:
-    """DC power flow ``Bbus theta = P`` with the reference angle fixed (MATPOWER's ``dcpf``).
+    """DC power flow ``Bbus theta = P`` with the reference angles fixed (MATPOWER's ``dcpf``).
 
     ``pg`` (p.u., in-service generators) and ``pd`` (p.u., per bus) default to the case's.
-    The reference bus's first generator takes the imbalance.
+    As in MATPOWER, every reference bus keeps its angle (a case may have several, e.g. one per
+    island) and its first generator takes that bus's imbalance, so the power balance holds at
+    every bus. Raises :class:`~gridopt.errors.NetworkError` for an island without a reference
+    bus (the system is singular: MATPOWER's ``dcpf`` fails there too) and for a solution that
+    is not finite (data so extreme that the solve overflows).
     """
     net = case if isinstance(case, Network) else Network(case)
+    bt = net.bus_types
+    orphans = net.unreferenced_islands()
+    if orphans:
+        buses = net.case.bus_numbers[orphans[0]]
+        shown = ", ".join(str(b) for b in buses[:10]) + (", ..." if buses.size > 10 else "")
+        raise NetworkError(f"{len(orphans)} island(s) without a reference bus, e.g. bus(es) "
+                           f"{shown}: the DC power flow has no unique solution (give each "
+                           "island a reference bus with a generator, or mark its buses "
+                           "isolated, BUS_TYPE = 4)")
     bbus, bf, pbusinj, pfinj = net.dc_matrices(x)
     pg0, _, _ = net.gen_setpoints()
     pd0, _ = net.loads()
     pg = pg0.copy() if pg is None else np.asarray(pg, float).copy()
     pd = pd0 if pd is None else np.asarray(pd, float)
+    if pg.shape != pg0.shape or pd.shape != pd0.shape:
+        raise NetworkError(f"pg needs {pg0.size} entries (in-service generators) and pd "
+                           f"{pd0.size} (buses); got {pg.size} and {pd.size}")
+    if not (np.all(np.isfinite(pg)) and np.all(np.isfinite(pd))):
+        raise NetworkError("pg or pd contains NaN or Inf")
     gs = net.case.bus[:, idx.GS] / net.base_mva
-    bt = net.bus_types
-    ref = bt.ref[0]
-    pbus = net.Cg @ pg - pd - gs - pbusinj
-    va = np.deg2rad(net.case.bus[:, idx.VA]).copy()
-    live = np.r_[bt.pv, bt.pq]
-    rhs = pbus[live] - bbus[live][:, [ref]].toarray().ravel() * va[ref]
-    va[live] = spla.spsolve(bbus[live][:, live].tocsc(), rhs)
-    flows = bf @ va + pfinj
-    p_ref = (bbus[ref] @ va)[0] + pbusinj[ref] + pd[ref] + gs[ref]
-    at_ref = np.flatnonzero(net.gen_bus == ref)
-    if at_ref.size:
-        pg[at_ref[0]] = p_ref - pg[at_ref[1:]].sum()
-    pf_all = np.zeros(net.case.n_branch)
-    pf_all[net.branch_rows] = flows * net.base_mva
-    pg_all = np.zeros(net.case.n_gen)
-    pg_all[net.gen_rows] = pg * net.base_mva
-    return DCPowerFlowResult(bus=net.case.bus_numbers, va_deg=np.rad2deg(va), pf=pf_all,
-                             pg=pg_all)
+    ref = bt.ref
+    with np.errstate(all="ignore"):
+        pbus = net.Cg @ pg - pd - gs - pbusinj
+        va = np.deg2rad(net.case.bus[:, idx.VA]).copy()
+        live = np.r_[bt.pv, bt.pq]
+        if live.size:
+            b_live = bbus[live]
+            rhs = pbus[live] - b_live[:, ref] @ va[ref]
+            va[live] = spla.spsolve(b_live[:, live].tocsc(), rhs)
+        flows = bf @ va + pfinj
+        # every reference bus's first generator takes its bus's imbalance (MATPOWER's runpf)
+        p_ref = bbus[ref] @ va + pbusinj[ref] + pd[ref] + gs[ref]
+        for k, r in enumerate(ref):
+            at_ref = np.flatnonzero(net.gen_bus == r)
+            if at_ref.size:
+                pg[at_ref[0]] = p_ref[k] - pg[at_ref[1:]].sum()
+        va_deg = np.rad2deg(va)
+        pf_all = np.zeros(net.case.n_branch)
+        pf_all[net.branch_rows] = flows * net.base_mva
+        pg_all = np.zeros(net.case.n_gen)
+        pg_all[net.gen_rows] = pg * net.base_mva
+    if not (np.isfinite(va_deg).all() and np.isfinite(pf_all).all()
+            and np.isfinite(pg_all).all()):
+        raise NetworkError("the DC power flow has no finite solution: the data overflow "
+                           "(extreme impedances, taps, loads or angles) or the system is "
+                           "singular")
+    return DCPowerFlowResult(bus=net.case.bus_numbers, va_deg=va_deg, pf=pf_all, pg=pg_all)

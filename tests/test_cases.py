@@ -179,3 +179,119 @@ def test_fuzzed_files_never_raise_anything_but_typed_errors(data):
             text = "\n".join(lines[:k] + lines[k + 1:])
     with contextlib.suppress(CaseFormatError):
         read_matpower("fuzz.m", text=text)
+
+
+# ------------------------------------------------------------------ field ranges (fuzz audit)
+def _case30_text_with(matrix, row, col, value):
+    from gridopt.cases.matpower import matpower_text
+    case = load_case("case30")
+    if matrix == "baseMVA":
+        case.base_mva = value
+    else:
+        getattr(case, matrix)[row, col] = value
+    return matpower_text(case)
+
+
+@pytest.mark.parametrize("matrix, row, col, value, column", [
+    ("gen", 2, 8, -np.inf, "PMAX"),              # an upper limit of -Inf is no "no limit"
+    ("gen", 2, 9, np.inf, "PMIN"),
+    ("branch", 4, 5, -1.0, "RATE_A"),
+    ("gen", 1, 3, -100.0, "QMAX"),               # below QMIN
+    ("bus", 6, 11, 0.8, "VMAX"),                 # below VMIN = 0.94
+    ("branch", 10, 8, -1.0, "TAP"),
+    ("bus", 3, 7, -1.0, "VM"),
+    ("gen", 0, 7, 1e15, "GEN_STATUS"),
+    ("branch", 7, 10, 2.0, "BR_STATUS"),
+    ("bus", 0, 0, 1e20, "BUS_I"),
+    ("bus", 0, 0, float(2 ** 63), "BUS_I"),
+    ("bus", 0, 0, np.inf, "BUS_I"),
+    ("gencost", 1, 3, np.inf, "NCOST"),
+    ("gencost", 0, 6, -np.inf, "COST"),          # c0 = -Inf: an objective of -Inf
+    ("branch", 3, 11, np.inf, "ANGMIN"),
+    ("branch", 3, 12, -np.inf, "ANGMAX"),
+    ("branch", 3, 11, 45.0, "ANGMIN"),           # above ANGMAX (set to 30 below)
+    ("bus", 9, 2, np.inf, "PD"),
+    ("bus", 9, 4, -np.inf, "GS"),
+    ("branch", 2, 9, 400.0, "SHIFT"),
+    ("gen", 3, 16, -1.0, "RAMP_AGC"),
+])
+def test_impossible_values_name_the_line_and_field(matrix, row, col, value, column):
+    from gridopt.cases.matpower import matpower_text
+    case = load_case("case30")
+    getattr(case, matrix)[row, col] = value
+    if (matrix, col, value) == ("branch", 11, 45.0):
+        case.branch[row, 12] = 30.0              # ANGMIN 45 > ANGMAX 30 degrees
+    with pytest.raises(CaseDataError) as err:
+        read_matpower("bad.m", text=matpower_text(case))
+    exc = err.value
+    assert f"column {column}" in str(exc) and exc.field == f"mpc.{matrix}", str(exc)
+    assert exc.line == read_matpower("ok.m", text=matpower_text(load_case("case30"))).line_of(
+        matrix, row)
+
+
+def test_base_mva_outside_its_range_is_refused():
+    for value in (1e308, 1e-300, np.inf):
+        with pytest.raises(CaseDataError, match="baseMVA"):
+            read_matpower("b.m", text=_case30_text_with("baseMVA", 0, 0, value))
+
+
+@pytest.mark.parametrize("matrix, col, value", [
+    ("gen", 3, np.inf), ("gen", 4, -np.inf), ("gen", 8, np.inf), ("gen", 9, -np.inf),
+    ("branch", 5, np.inf), ("branch", 6, np.inf), ("branch", 11, -np.inf),
+    ("branch", 12, np.inf), ("bus", 11, np.inf), ("gen", 16, np.inf),
+])
+def test_infinity_loads_where_matpower_means_no_limit(matrix, col, value):
+    from gridopt import run_ac_pf
+    case = read_matpower("ok.m", text=_case30_text_with(matrix, 1, col, value))
+    assert getattr(case, matrix)[1, col] == value
+    assert run_ac_pf(case).converged
+
+
+def test_bus_numbers_up_to_two_to_the_53_are_exact():
+    from gridopt import Network
+    from gridopt.cases.matpower import matpower_text
+    case = load_case("case30")
+    big = 2 ** 53 - 1
+    old = case.bus[5, 0]
+    case.bus[5, 0] = big
+    for arr, col in ((case.gen, 0), (case.branch, 0), (case.branch, 1)):
+        arr[arr[:, col] == old, col] = big
+    back = read_matpower("big.m", text=matpower_text(case))
+    assert back.bus_numbers[5] == big and back.bus_index(big)[0] == 5
+    Network(back)
+    with pytest.raises(CaseDataError, match="is not in the case"):
+        back.bus_index(float(2 ** 63))
+
+
+def test_a_utf8_byte_order_mark_is_skipped(tmp_path):
+    from gridopt.cases.matpower import matpower_text
+    text = matpower_text(load_case("case30"))
+    path = tmp_path / "bom.m"
+    path.write_bytes(b"\xef\xbb\xbf" + text.encode("utf-8"))
+    assert read_matpower(path).n_bus == 30
+    assert load_case(path).n_bus == 30
+    assert read_matpower("bom.m", text="\ufeff" + text).n_bus == 30
+
+
+@pytest.mark.parametrize("digit", ["\u0661", "\uff11", "\u0967"])   # Arabic-Indic, full-width,
+def test_digits_of_other_scripts_are_not_numbers(digit):           # Devanagari one
+    text = PGLIB_STYLE.replace("\t21\t 2\t 100.0", f"\t21\t 2\t {digit}00.0", 1)
+    with pytest.raises(CaseFormatError, match="not a number") as err:
+        read_matpower("digits.m", text=text)
+    assert err.value.line == 11 and err.value.field == "mpc.bus"
+    scalar = PGLIB_STYLE.replace("mpc.baseMVA = 100.0;", f"mpc.baseMVA = {digit}00.0;")
+    with pytest.raises(CaseFormatError, match="not a number"):
+        read_matpower("digits.m", text=scalar)
+
+
+def test_arrays_changed_after_loading_are_checked_by_the_network():
+    from gridopt import Network
+    case = load_case("case30")
+    case.gen[2, 8] = -np.inf
+    with pytest.raises(CaseDataError, match="PMAX"):
+        Network(case)
+    case = load_case("case30")
+    case.base_mva = 1e-4                    # valid, but 1e308 MW of load overflows per unit
+    case.bus[4, 2] = 1e305
+    with pytest.raises(CaseDataError, match="not finite in per unit"):
+        Network(case)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fedrl.cli import main
-from gridopt import load_case, run_ac_pf
+from gridopt import load_case
 
 
 def run(capsys, *argv):
@@ -18,14 +18,18 @@ def run(capsys, *argv):
 
 
 def test_pf_json_contract(capsys):
+    from conftest import to_ppc
+    from pypower.api import ppoption, runpf
     code, out, _ = run(capsys, "pf", "case30", "--json")
     assert code == 0
     data = json.loads(out)
     for key in ("converged", "iterations", "bus", "vm", "va_deg"):
         assert key in data
-    ref = run_ac_pf(load_case("case30"))
-    assert data["converged"] is True and data["bus"] == list(range(1, 31))
-    assert np.allclose(data["vm"], ref.vm) and np.allclose(data["va_deg"], ref.va_deg)
+    # the peer on the same numbers, not our own library call
+    ref, ok = runpf(to_ppc(load_case("case30")), ppoption(VERBOSE=0, OUT_ALL=0))
+    assert ok and data["converged"] is True and data["bus"] == list(range(1, 31))
+    assert np.allclose(data["vm"], ref["bus"][:, 7], atol=1e-8)
+    assert np.allclose(data["va_deg"], ref["bus"][:, 8], atol=1e-6)
 
 
 def test_pf_accepts_a_path_and_prints_a_table(capsys, tmp_path):
@@ -154,3 +158,21 @@ def test_audit_human_report_and_ac_model(capsys):
 def test_audit_bad_input(capsys, argv, words):
     code, _, err = run(capsys, *argv)
     assert code == 2 and words in err
+
+
+def test_simulate_json_contract(capsys):
+    code, out, err = run(capsys, "simulate", "--steps", "6", "--warmup", "30", "--policy",
+                         "max_mtd", "--json")
+    assert code == 0
+    d = json.loads(out)
+    assert d["policy"] == "max_mtd" and len(d["log"]) == 6
+    for key in ("mean_reward", "step_recall", "stealthy_burst_recall", "fpr", "eta_q",
+                "mean_abs_imbalance_mw", "shed_mwh", "mtd_effort"):
+        assert key in d["metrics"]["mean"] and key in d["metrics"]["mg_1"]
+    assert d["metrics"]["mean"]["mtd_effort"] == pytest.approx(1.0)    # every device at 20 %
+    assert {"events", "open_events"} <= set(d["islanding"])
+
+
+def test_simulate_refuses_an_unwritable_plot_before_calibrating(capsys, tmp_path):
+    code, _, err = run(capsys, "simulate", "--plot", str(tmp_path / "no" / "such" / "x.png"))
+    assert code == 2 and "--plot" in err and "does not exist" in err

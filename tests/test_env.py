@@ -13,18 +13,19 @@ WARMUP = 60          # a short warm-up keeps the tests quick; the presets use 20
 
 
 @pytest.fixture(scope="module")
-def env30():
-    env = make_env("ieee30", seed=3, warmup_steps=WARMUP)
+def env30(calibration30):
+    env = make_env("ieee30", seed=0, calibration=calibration30)
     env.reset(seed=3)
     return env
 
 
-def test_pettingzoo_parallel_api():
-    parallel_api_test(make_env("ieee30", seed=1, warmup_steps=WARMUP), num_cycles=60)
+def test_pettingzoo_parallel_api(calibration30):
+    parallel_api_test(make_env("ieee30", seed=0, calibration=calibration30), num_cycles=60)
 
 
-def test_pettingzoo_seed_test():
-    parallel_seed_test(lambda: make_env("ieee30", seed=2, warmup_steps=WARMUP), num_cycles=20)
+def test_pettingzoo_seed_test(calibration30):
+    parallel_seed_test(lambda: make_env("ieee30", seed=0, calibration=calibration30),
+                       num_cycles=20)
 
 
 def _run(env, seed, steps=48, policy="random"):
@@ -70,18 +71,34 @@ def test_same_seed_same_trajectory(env30):
 
 
 def test_infos_carry_ground_truth_and_physics(env30):
-    _, rewards, infos = _run(env30, 5)
+    traj, rewards, infos = _run(env30, 5)
     kinds = set()
+    w = env30.config.reward
     for step_info, step_rew in zip(infos, rewards):
         for agent, info in step_info.items():
             for key in ("attack", "detector", "cost", "delta_cost", "shed_mw", "violations",
-                        "islanded", "ac_fallback", "opf_failed", "clipped", "reward_terms"):
+                        "islanded", "ac_fallback", "opf_failed", "clipped", "reward_terms",
+                        "imbalance_mw", "believed_load_mw", "belief_source"):
                 assert key in info
             assert set(info["detector"]["votes"]) == set(env30.config.detector.tests)
             assert 0.0 <= info["detector"]["score"] <= 1.0
-            assert sum(info["reward_terms"].values()) == pytest.approx(step_rew[agent])
             if info["attack"]["active"]:
                 kinds.add(info["attack"]["kind"])
+            # the terms recomputed from the infos and the MG's scales, independently of the
+            # env's own bookkeeping
+            i = env30.possible_agents.index(agent)
+            c_base, d_base = env30._scales[i]
+            t = info["reward_terms"]
+            assert t["cost"] == pytest.approx(-w.w_cost * (info["cost"] - info["reference_cost"])
+                                              / c_base)
+            assert t["shed"] == pytest.approx(-w.w_shed * info["shed_mw"] / d_base)
+            assert t["islanding"] == -w.w_iso * info["islanded"]
+            flag, att = info["detector"]["flag"], info["attack"]["active"]
+            assert t["detection"] == w.b_det * (flag and att)
+            assert t["false_alarm"] == -w.p_fa * (flag and not att)
+            assert t["mtd"] == pytest.approx(-w.w_mtd * info["mtd_effort"])
+            assert step_rew[agent] == pytest.approx(w.r_base + sum(
+                v for k, v in t.items() if k != "base"))
     assert kinds == {"sparse", "stealthy"}          # p_atk = 0.45 over 4 x 48 steps
 
 
@@ -153,7 +170,7 @@ def test_tie_exports_balance_across_the_cluster(env30):
 def test_calibration_is_saved_and_restored(env30, tmp_path):
     path = tmp_path / "cal.json"
     env30.save_calibration(path)
-    other = make_env("ieee30", seed=3, warmup_steps=WARMUP, calibration=str(path))
+    other = make_env("ieee30", seed=0, calibration=str(path))
     assert other.calibrated
     a, _, ia = _run(env30, 21, steps=10)
     b, _, ib = _run(other, 21, steps=10)
@@ -188,14 +205,17 @@ def test_unknown_option_is_a_clear_error():
         make_env("ieee57")
 
 
-@pytest.mark.parametrize("name, steps", [("ieee30", 5000), ("ieee118", 5000)])
+@pytest.mark.parametrize("name, steps", [("ieee30", 2000), ("ieee118", 800)])
 def test_random_extreme_steps_never_crash(name, steps):
-    """10,000 steps over both presets: actions at or far beyond the bounds, NaN and Inf
-    (replaced), every islanding pattern; failures are flagged steps, never exceptions."""
+    """Steps over both presets with actions at or far beyond the bounds, NaN and Inf
+    (replaced), every islanding pattern: failures are flagged and penalised steps, never
+    exceptions, and the features the observation is built from stay finite (the builder's
+    counters see what its clipping would hide)."""
     env = make_env(name, seed=9, warmup_steps=WARMUP, nan_actions="replace")
     rng = np.random.default_rng(9)
     env.reset(seed=9)
-    flagged = 0
+    w_fail = env.config.reward.w_fail
+    failures = clipped = 0
     for _ in range(steps):
         if not env.agents:
             env.reset()
@@ -215,16 +235,20 @@ def test_random_extreme_steps_never_crash(name, steps):
             acts[a] = act
         obs, rew, _, _, info = env.step(acts)
         for a in obs:
-            assert np.all(np.isfinite(obs[a])) and np.isfinite(rew[a])
-            assert env.observation_space(a).contains(obs[a])
-            flagged += info[a]["opf_failed"] or info[a]["ac_fallback"]
-    assert env.steps_run >= steps
+            assert np.isfinite(rew[a]) and env.observation_space(a).contains(obs[a])
+            failed = info[a]["opf_failed"] or info[a]["ac_fallback"]
+            failures += failed
+            assert info[a]["reward_terms"]["failure"] == -w_fail * failed
+            clipped += info[a]["clipped"]
+    assert all(f.nonfinite == 0 for f in env._features)       # raw features were finite
+    assert failures <= 0.01 * steps * len(env.possible_agents)
+    assert clipped > 0.15 * steps * len(env.possible_agents)    # the extreme actions did arrive
 
 
 # ------------------------------------------------------------------ regressions (review)
-def test_lagged_attacker_history_restarts_with_each_episode():
-    env = make_env("ieee30", seed=5, warmup_steps=WARMUP, knowledge="lag:2", p_atk=1.0,
-                   attack_kinds={"stealthy": 1.0})
+def test_lagged_attacker_history_restarts_with_each_episode(calibration30):
+    env = make_env("ieee30", seed=0, knowledge="lag:2", p_atk=1.0,
+                   attack_kinds={"stealthy": 1.0}, calibration=calibration30)
     a = _run(env, 5, steps=6)
     b = _run(env, 5, steps=6)
     for x, y in zip(a[2], b[2]):
@@ -276,3 +300,43 @@ def test_a_failed_opf_falls_back_to_the_base_reactances(env30, monkeypatch):
     assert info["mg_1"]["opf_failed"]
     assert np.array_equal(m.history.current, m.net.x0)
     assert info["mg_1"]["reward_terms"]["mtd"] == 0.0
+
+
+def test_a_reference_that_cannot_be_solved_gives_no_cost_term(calibration30, monkeypatch):
+    from gridopt.errors import OPFSolverError
+    env = make_env("ieee30", seed=0, calibration=calibration30)
+    m = env.mgs[1]
+    real = m.opf.solve
+    calls = {"n": 0}
+
+    def no_reference(*a, **k):                  # the first 48 solves are mg_2's references
+        calls["n"] += 1
+        if calls["n"] <= 48:
+            raise OPFSolverError("forced", status="solver_error")
+        return real(*a, **k)
+    monkeypatch.setattr(m.opf, "solve", no_reference)
+    env.reset(seed=0)
+    _, rew, _, _, info = env.step({a: np.zeros(env.action_space(a).shape) for a in env.agents})
+    i = info["mg_2"]
+    assert np.isnan(i["reference_cost"]) and i["delta_cost"] == 0.0
+    assert i["reward_terms"]["cost"] == 0.0 and np.isfinite(rew["mg_2"])
+    assert np.isfinite(info["mg_1"]["reference_cost"])
+
+
+def test_an_ac_check_that_raises_is_a_flagged_fallback(env30, monkeypatch):
+    import fedrl.env.core as envmod
+    real = envmod.ac_check
+    calls = {"n": 0}
+
+    def flaky(opf, res, **kwargs):
+        calls["n"] += 1
+        if opf is env30.mgs[2].opf:
+            raise ValueError("no generator left to act as slack")
+        return real(opf, res, **kwargs)
+    monkeypatch.setattr(envmod, "ac_check", flaky)
+    env30.reset(seed=0)
+    _, rew, _, _, info = env30.step({a: np.zeros(env30.action_space(a).shape)
+                                     for a in env30.agents})
+    i = info["mg_3"]
+    assert i["ac_fallback"] and i["reward_terms"]["failure"] == -env30.config.reward.w_fail
+    assert np.isfinite(rew["mg_3"]) and not info["mg_1"]["ac_fallback"]

@@ -86,10 +86,16 @@ def test_accountant_reproduces_a_published_value():
     rdp = compute_rdp(q=q, noise_multiplier=sigma, steps=steps, orders=orders)
     eps = min(r - math.log(1e-5) / (a - 1) for r, a in zip(rdp, orders))
     assert round(eps, 2) == 2.92
+    # through the public interface: the same mechanism; Opacus' conversion to (epsilon, delta)
+    # (Balle et al. 2020) is tighter than the classical one, so below 2.92 but not far
     acc = PrivacyAccountant()
-    acc._acc.history = [(sigma, q, steps)]
-    acc.rounds = steps
-    assert acc.epsilon(1e-5) < 2.92
+    acc.step(sigma, 1.0, rounds=steps, sample_rate=q)
+    ours = acc.epsilon(1e-5)
+    assert 0.75 * eps < ours < eps and acc.rounds == steps          # 2.52 against 2.92
+    # half the noise spends far more
+    loud = PrivacyAccountant()
+    loud.step(sigma / 2, 1.0, rounds=steps, sample_rate=q)
+    assert loud.epsilon(1e-5) > 3 * ours
 
 
 def test_full_participation_rounds_compose():

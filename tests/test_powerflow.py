@@ -130,3 +130,105 @@ def test_moving_the_slack_for_q_limits_keeps_the_original_reference_angle():
     res = run_ac_pf(case, enforce_q_limits=True, tol=1e-10)
     assert res.slack_bus != 1                    # the reference generator hit its limit
     assert res.va_deg[0] == pytest.approx(case.bus[0, idx.VA], abs=1e-12)
+
+
+# ------------------------------------------------------------------ bad and extreme data
+@pytest.mark.parametrize("what", ["VM", "VG"])
+@pytest.mark.parametrize("compiled", [True, False])
+def test_zero_voltage_magnitude_is_a_reported_failure_in_both_newton_loops(what, compiled,
+                                                                           monkeypatch):
+    """VM = 0 at a PQ bus or VG = 0 at a generator: MATPOWER's Jacobian divides by |V| there;
+    ours has a zero column, a refused pivot and SuperLU's 'singular': no ZeroDivisionError,
+    no NaN, a non-converged result with the start's finite voltages."""
+    import warnings
+
+    from gridopt import fastnewton
+
+    case = load_case("case118")
+    if what == "VM":
+        case.bus[np.flatnonzero(case.bus[:, idx.BUS_TYPE] == idx.PQ)[0], idx.VM] = 0.0
+    else:
+        case.gen[3, idx.VG] = 0.0
+    statuses = []
+    if fastnewton.newton is not None:
+        kernel = fastnewton.newton
+
+        def spy(*args):
+            out = kernel(*args)
+            statuses.append(out[0])
+            return out
+        monkeypatch.setattr(fastnewton, "newton", spy)
+    pf = ACPowerFlow(Network(case))
+    pf._solver(pf.net.bus_types).compiled_loop = compiled
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")          # no division-by-zero warning either
+        res = pf.solve()
+    assert not res.converged and np.isfinite(res.mismatch) and res.mismatch > 1e-8
+    assert np.all(np.isfinite(res.vm)) and np.all(np.isfinite(res.va_deg))
+    assert np.all(np.isfinite(res.pf)) and np.all(np.isfinite(res.pg))
+    if compiled and fastnewton.newton is not None:
+        assert statuses == [fastnewton.NEEDS_PIVOTING]     # the kernel handed over, alive
+
+
+def test_non_finite_start_and_overflow_keep_the_last_finite_iterate():
+    case = load_case("case30")
+    pf = ACPowerFlow(Network(case))
+    pd, qd = pf.net.loads()
+    bad = pd.copy()
+    bad[4] = np.inf
+    res = pf.solve(pd=bad, qd=qd)
+    assert not res.converged and res.mismatch == np.inf and np.all(np.isfinite(res.vm))
+    huge = pd.copy()
+    huge[4] = 1e300                              # the first step overflows
+    for compiled in (True, False):
+        pf._solver(pf.net.bus_types).compiled_loop = compiled
+        res = pf.solve(pd=huge, qd=qd)
+        assert not res.converged and np.isfinite(res.mismatch) and res.mismatch >= 1e299
+        assert np.all(np.isfinite(res.vm)) and np.all(np.isfinite(res.va_deg))
+
+
+@pytest.mark.parametrize("name", ["case30", "case118"])
+def test_dc_pf_with_two_reference_buses_is_matpowers_and_balances_every_bus(name):
+    """MATPOWER's dcpf keeps every reference angle fixed and each reference bus's first
+    generator takes its bus's imbalance (before: one reference, a KCL error of ~1.5 GW)."""
+    case = matpower_case(name)
+    gen_bus = case.bus_index(case.gen[:, idx.GEN_BUS])
+    case.bus[gen_bus[3], idx.BUS_TYPE] = idx.REF
+    assert np.count_nonzero(case.bus[:, idx.BUS_TYPE] == idx.REF) == 2
+    ours = run_dc_pf(case)
+    ref, ok = rundcpf(to_ppc(case), ppoption(VERBOSE=0, OUT_ALL=0))
+    assert ok
+    assert np.max(np.abs(ours.va_deg - ref["bus"][:, idx.VA])) < 1e-8
+    assert np.max(np.abs(ours.pf - ref["branch"][:, 13])) < 1e-8
+    assert np.max(np.abs(ours.pg - ref["gen"][:, idx.PG])) < 1e-8
+    net = Network(case)
+    bbus, _, pbusinj, _ = net.dc_matrices()
+    flow_out = (bbus @ np.deg2rad(ours.va_deg) + pbusinj) * case.base_mva
+    inj = np.bincount(gen_bus, ours.pg, case.n_bus) - case.bus[:, idx.PD] - case.bus[:, idx.GS]
+    assert np.max(np.abs(flow_out - inj)) < 1e-8
+
+
+def test_dc_pf_island_without_a_reference_is_a_network_error():
+    from gridopt import NetworkError
+
+    case = load_case("case30")
+    case.branch[33, idx.BR_STATUS] = 0           # 25-26: bus 26 is left alone
+    with pytest.raises(NetworkError, match="without a reference bus.*26"):
+        run_dc_pf(case)
+    ac = run_ac_pf(case)                         # the AC flow reports it instead
+    assert not ac.converged and np.all(np.isfinite(ac.vm))
+    case.bus[25, idx.BUS_TYPE] = idx.NONE        # isolated: out of the power flow
+    res = run_dc_pf(case)
+    assert np.all(np.isfinite(res.va_deg)) and run_ac_pf(case).converged
+
+
+def test_dc_pf_that_overflows_is_a_network_error():
+    from gridopt import NetworkError
+
+    case = load_case("case30")
+    case.branch[15, idx.TAP] = 1e308             # a valid number; the susceptance vanishes
+    with pytest.raises(NetworkError, match="no finite solution"):
+        run_dc_pf(case)
+    net = Network(load_case("case30"))
+    with pytest.raises(NetworkError, match="NaN or Inf"):
+        run_dc_pf(net, pd=np.full(30, np.nan))

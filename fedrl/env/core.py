@@ -45,7 +45,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import pickle
 import time
+from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
 
@@ -217,6 +219,13 @@ class MicrogridClusterEnv(ParallelEnv):
                                              self.cluster.dt_h)
         self._k = 0
 
+    # ------------------------------------------------------------------ copies
+    def __deepcopy__(self, memo: dict) -> MicrogridClusterEnv:
+        """A copy that steps exactly as the original from here on. Through pickle: cvxpy's
+        deepcopy gives variables new ids, which the compiled OPFs' value maps are keyed by;
+        pickling keeps them (and drops the solver objects, rebuilt at the first solve)."""
+        return pickle.loads(pickle.dumps(self, protocol=pickle.HIGHEST_PROTOCOL))
+
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Box:
         return self._obs_space[agent]
@@ -235,6 +244,7 @@ class MicrogridClusterEnv(ParallelEnv):
             self.calibrate()
         for m in self.mgs:
             m.reset_state()
+            m.opf.compiled.reset_solver()     # an episode never depends on the ones before
         self._k = 0
         self.agents = list(self.possible_agents)
         self.tracker.new_episode()
@@ -274,11 +284,19 @@ class MicrogridClusterEnv(ParallelEnv):
             self._scales.append((max(abs(c_base), 1e-6), max(d_base, 1e-6)))
         self._references_ready = True
 
-    def calibrate(self, steps: int | None = None) -> None:
+    def calibrate(self, steps: int | None = None,
+                  progress: Callable[[int, int, str], None] | None = None) -> None:
         """Algorithm 1's warm-up: clean steps under random (75 %) / zero (25 %) actions, then
-        calibrate each MG's detector on them and freeze its thresholds."""
+        calibrate each MG's detector on them and freeze its thresholds.
+
+        ``progress(done, total, what)`` is called after every warm-up step and every
+        detector fitted (``total`` = warm-up steps + microgrids), e.g. to drive a progress
+        bar: calibration is the slow part of a first reset (the autoencoders)."""
         cfg = self.config
+        if not self._references_ready:
+            self._prepare_references()
         n = steps or cfg.warmup_steps or self.cluster.warmup_steps
+        total = n + len(self.mgs)
         rng = np.random.default_rng([cfg.seed, 7919])       # its own stream: reproducible
         buffers = [[] for _ in self.mgs]
         jvals = [[] for _ in self.mgs]
@@ -301,10 +319,14 @@ class MicrogridClusterEnv(ParallelEnv):
                 if m.kalman is not None:
                     nis[i].append(self._kalman(m, res, est))
                 m.belief = m.operator.next_belief(k + 1, loads)
+            if progress is not None:
+                progress(t + 1, total, "warm-up")
         for i, m in enumerate(self.mgs):
             m.detector.calibrate(np.array(buffers[i]), J=np.array(jvals[i]),
                                  nis=np.array(nis[i]) if m.kalman is not None else None)
             m.reset_state()
+            if progress is not None:
+                progress(n + i + 1, total, f"detector {m.mg.name}")
         self.calibrated = True
 
     def calibration_state(self) -> dict:

@@ -26,7 +26,10 @@ time                        2      ``sin``, ``cos`` of the time of day
 MTD effort                  1      mean ``|dx| / dx_max`` of the applied D-FACTS set-points
 ==========================  =====  ========================================================
 
-Every entry is clipped to ``[-CLIP, CLIP]`` so that it always lies in the observation space.
+Every entry is clipped to ``[-CLIP, CLIP]`` so that it always lies in the observation space;
+the builder counts what it had to repair (``nonfinite``: NaN/Inf entries replaced, ``clipped``:
+finite entries beyond the clip), so that a test or a run can tell a healthy feature stream from
+one the clipping hides.
 """
 
 from __future__ import annotations
@@ -69,6 +72,8 @@ class ObservationBuilder:
         self.load_scale = max(float(load_scale_mw), 1e-9)
         self.t_iso_min, self.k_steps = t_iso_min, k_steps
         self.size = 2 * n_bus + self.n_gen + 13
+        self.nonfinite = 0
+        self.clipped = 0
 
     def build(self, x: ObsInputs) -> np.ndarray:
         soc = x.soc_frac if x.soc_frac.size else np.zeros(1)
@@ -86,5 +91,9 @@ class ObservationBuilder:
             [x.mtd_effort],
         ]
         obs = np.concatenate([np.asarray(p, float).ravel() for p in parts])
-        obs = np.nan_to_num(obs, nan=0.0, posinf=CLIP, neginf=-CLIP)
+        finite = np.isfinite(obs)
+        if not finite.all():
+            self.nonfinite += int(np.sum(~finite))
+            obs = np.nan_to_num(obs, nan=0.0, posinf=CLIP, neginf=-CLIP)
+        self.clipped += int(np.sum(finite & (np.abs(obs) > CLIP)))
         return np.clip(obs, -CLIP, CLIP).astype(np.float32)

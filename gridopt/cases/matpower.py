@@ -26,7 +26,9 @@ from gridopt.errors import CaseFormatError
 
 _ASSIGN = re.compile(r"^\s*([A-Za-z]\w*)\.([A-Za-z]\w*)\s*=\s*(.*)$")
 _FUNCTION = re.compile(r"^\s*function\s+(?:\[?\s*([A-Za-z]\w*)\s*\]?\s*=\s*)?([A-Za-z]\w*)")
-_NUMBER = re.compile(r"^[+-]?((\d+\.?\d*|\.\d+)([eEdD][+-]?\d+)?|inf|nan)$", re.IGNORECASE)
+# ASCII digits only: Python's float() and \d also take other scripts' digits ('\u0663' is 3)
+_NUMBER = re.compile(r"^[+-]?(([0-9]+\.?[0-9]*|\.[0-9]+)([eEdD][+-]?[0-9]+)?|inf|nan)$",
+                     re.IGNORECASE | re.ASCII)
 
 
 @dataclass
@@ -60,7 +62,7 @@ def _parse_numbers(tokens: list[str], *, path: str | None, line: int,
                    fieldname: str) -> list[float]:
     """Fast path: Python's float() for plain tokens; the strict checker names a bad one."""
     try:
-        if not any("_" in t for t in tokens):
+        if not any("_" in t or not t.isascii() for t in tokens):
             return [float(t) for t in tokens]
     except ValueError:
         pass
@@ -78,14 +80,16 @@ def read_matpower(source: str | Path, *, text: str | None = None) -> Case:
     """Parse a MATPOWER case file into a :class:`Case`.
 
     ``source`` is the path (also used in error messages); pass ``text`` to parse a string
-    instead of reading the file.
+    instead of reading the file. A UTF-8 byte-order mark is skipped; numbers must be written
+    with ASCII digits (as MATLAB reads them).
     """
     path = str(source)
     if text is None:
         try:
-            text = Path(source).read_text(encoding="utf-8", errors="replace")
+            text = Path(source).read_text(encoding="utf-8-sig", errors="replace")
         except OSError as exc:
             raise CaseFormatError(f"cannot read the file: {exc.strerror}", path=path) from None
+    text = text.removeprefix("\ufeff")
     struct, name = None, Path(path).stem
     scalars: dict[str, tuple[object, int]] = {}
     matrices: dict[str, _Matrix] = {}
@@ -271,6 +275,15 @@ def _matrix_text(name: str, arr: np.ndarray, header: tuple[str, ...] | None) -> 
 
 def write_matpower(case: Case, path: str | Path, *, comment: str | None = None) -> None:
     """Write ``case`` as a MATPOWER version 2 file whose numbers read back exactly."""
+    Path(path).write_text(matpower_text(case, comment=comment), encoding="utf-8")
+
+
+def matpower_text(case: Case, *, comment: str | None = None) -> str:
+    """The text :func:`write_matpower` writes: a MATPOWER version 2 file of ``case``.
+
+    The arrays are written as they are, without validation, so a test can write a case it
+    has broken on purpose and read it back through :func:`read_matpower`.
+    """
     name = re.sub(r"\W", "_", case.name) or "case"
     if not name[0].isalpha():
         name = "case_" + name
@@ -287,4 +300,4 @@ def write_matpower(case: Case, path: str | Path, *, comment: str | None = None) 
     if case.bus_names is not None:
         quoted = "\n".join("\t'" + n.replace("'", "''") + "';" for n in case.bus_names)
         parts += ["", "%% bus names", "mpc.bus_name = {", quoted, "};"]
-    Path(path).write_text("\n".join(parts) + "\n", encoding="utf-8")
+    return "\n".join(parts) + "\n"

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from gridopt import idx
+from gridopt.errors import NetworkError
 from gridopt.opf.result import ACCheck, OPFResult, Violation
 
 if TYPE_CHECKING:
@@ -34,18 +35,20 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
     ``v0`` (complex bus voltages, e.g. the previous step's solution) warm-starts the Newton
     iterations; generator buses still start at their voltage set-points. ``pd_mw`` and
     ``qd_mvar`` (both or neither, every bus) replace the OPF's loads net of its shedding, and
-    ``export_mw`` its boundary export (see the module docstring).
+    ``export_mw`` its boundary export (see the module docstring). Raises
+    :class:`~gridopt.errors.NetworkError` (a ``ValueError``) for inconsistent overrides and
+    when islanded operation leaves no generator to be the AC slack.
     """
     net, base = opf.net, opf.base
     pf = opf.acpf
     pg = result.pg[net.gen_rows] / base
     if (pd_mw is None) != (qd_mvar is None):
-        raise ValueError("pass both pd_mw and qd_mvar, or neither")
+        raise NetworkError("pass both pd_mw and qd_mvar, or neither")
     if pd_mw is not None:
         pd = np.asarray(pd_mw, float) / base
         qd = np.asarray(qd_mvar, float) / base
         if pd.shape != (net.n_bus,) or qd.shape != (net.n_bus,):
-            raise ValueError(f"pd_mw and qd_mvar need {net.n_bus} entries")
+            raise NetworkError(f"pd_mw and qd_mvar need {net.n_bus} entries")
     else:
         pd = opf._get(opf.p_pd).copy()
         qd = opf._get(opf.p_qd).copy()
@@ -68,7 +71,10 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
         gen_on[opf.upstream] = False
         ref_gen = opf.island_slack
     if ref_gen is None and not gen_on.any():
-        raise ValueError("no generator left to act as slack")
+        rows = ", ".join(str(int(r) + 1) for r in net.gen_rows[opf.upstream])
+        raise NetworkError("the AC check of an islanded dispatch needs a local generator as "
+                           "its slack, but every in-service generator is an upstream one (gen "
+                           f"rows {rows}); the DC dispatch is available with ac_check=False")
     qg = result.qg[net.gen_rows] / base if result.qg is not None else None
     out = pf.solve(pg=pg, qg=qg, vg=vg, pd=pd, qd=qd, x=result.reactance, gen_on=gen_on,
                    ref_gen=ref_gen, tol=tol, max_iter=max_iter, v0=v0)

@@ -27,6 +27,14 @@ the problem strongly convex in those variables, which is what lets OSQP converge
 iterations and polish to an exact active set (without it OSQP needs thousands of iterations on
 the LP-like penalty block and polishing fails). A side effect, documented: when shedding is
 needed it is spread over buses rather than piled on one.
+
+Data ranges: every number the problem is built from (loads, shunts, cost coefficients in the
+solver's units, susceptances, phase-shift injections) must lie within ``+-OPF_DATA_LIMIT``
+(1e12, per unit and $/h); otherwise the build raises :class:`~gridopt.errors.CaseDataError`
+naming the row and field. Limits at or beyond it count as no limit on their permissive side
+(``PMAX = 1e308`` MW, like ``Inf``) and are clipped to it on the other (``PMIN = 1e308`` MW
+stays impossible). A generator with ``PMIN > PMAX`` makes every solve in which it is available
+raise :class:`~gridopt.errors.OPFInfeasibleError` (family "generator limits", naming it).
 """
 
 from __future__ import annotations
@@ -42,7 +50,13 @@ import scipy.sparse as sp
 from gridopt import idx
 from gridopt.cases.case import Case
 from gridopt.devices import BESUnit, DFactsLine
-from gridopt.errors import NetworkError, OPFError, OPFInfeasibleError, OPFSolverError
+from gridopt.errors import (
+    GridoptError,
+    NetworkError,
+    OPFError,
+    OPFInfeasibleError,
+    OPFSolverError,
+)
 from gridopt.network import Network
 from gridopt.opf.compiled import CompiledProblem, SolveOutcome
 from gridopt.opf.result import BESDispatch, OPFResult
@@ -52,18 +66,23 @@ OK_STATUSES = (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
 # quadratic tie-breaker of every soft constraint, relative to its linear price per p.u.:
 # enough strong convexity for OSQP, small enough that the price order holds for large slacks
 TIE_BREAK = 0.3
+# the largest magnitude of the problem's data, per unit and $/h (module docstring)
+OPF_DATA_LIMIT = 1e12
 
 
 def bound(expr: cp.Expression, lo: np.ndarray, hi: np.ndarray,
           scale: cp.Expression | None = None) -> list[cp.Constraint]:
-    """``lo <= expr <= hi`` where the bounds are finite (MATPOWER writes Inf for none);
+    """``lo <= expr <= hi``; a bound at or beyond ``OPF_DATA_LIMIT`` on its permissive side
+    (MATPOWER's Inf: no limit) is left out, one on the wrong side (an upper bound of -Inf) is
+    clipped to ``-+OPF_DATA_LIMIT`` (still impossible, in numbers a solver can hold);
     ``scale`` multiplies both bounds (availability of the upstream grid)."""
     out = []
     for b, upper in ((np.asarray(lo, float), False), (np.asarray(hi, float), True)):
-        k = np.flatnonzero(np.isfinite(b))
+        k = np.flatnonzero(~(b >= OPF_DATA_LIMIT) if upper else ~(b <= -OPF_DATA_LIMIT))
         if k.size == 0:
             continue
-        rhs = b[k] if scale is None else scale * b[k]
+        rhs = np.clip(b[k], -OPF_DATA_LIMIT, OPF_DATA_LIMIT)
+        rhs = rhs if scale is None else scale * rhs
         out.append(expr[k] <= rhs if upper else expr[k] >= rhs)
     return out
 
@@ -118,9 +137,11 @@ class GenCosts:
                 self.pwl_slopes.append(m)
                 self.pwl_intercepts.append(y[:-1] - m * x[:-1])
 
-    def marginal_cost_max(self, pmax_mw: np.ndarray) -> float:
-        """Largest marginal cost ($/MWh) any generator reaches within its limits."""
-        mc = 2 * self.c2 * np.maximum(pmax_mw, 0) + self.c1
+    def marginal_cost_max(self, pmax_mw: np.ndarray, unlimited_mw: float = np.inf) -> float:
+        """Largest marginal cost ($/MWh) any generator reaches within its limits; an infinite
+        ``PMAX`` counts as ``unlimited_mw``."""
+        pmax = np.where(np.isinf(pmax_mw), unlimited_mw, pmax_mw)
+        mc = 2 * self.c2 * np.maximum(pmax, 0) + self.c1
         for m in self.pwl_slopes:
             mc = np.r_[mc, m]
         return float(np.max(np.abs(mc))) if mc.size else 0.0
@@ -145,7 +166,10 @@ class OPFModel:
                  upstream_gens: Sequence[int] | str | None = "ref", dt_h: float = 0.5,
                  voll: float | None = None, solver: str | None = None,
                  solver_settings: Mapping | None = None, v_band: tuple[float, float] = (0.94, 1.06),
-                 ) -> None:
+                 memory_limit_gib: float | None = None) -> None:
+        """``memory_limit_gib`` overrides the build-memory limit
+        (:data:`gridopt.opf.compiled.MEMORY_LIMIT_GIB`, env ``GRIDOPT_OPF_MEMORY_GIB``): a
+        build estimated above it raises :class:`~gridopt.errors.OPFTooLargeError`."""
         self.net = case if isinstance(case, Network) else Network(case)
         net = self.net
         self.case = net.case
@@ -173,13 +197,28 @@ class OPFModel:
         # load is an injection, and shedding it must not earn the VOLL)
         self.live = net.types != idx.NONE          # isolated buses are out of the problem
         self.load_bus = np.flatnonzero((pd0 > 0) & self.live)
-        mc = self.costs.marginal_cost_max(gen[:, idx.PMAX])
+        self._check_data()
+        # an unlimited Pmax (Inf, or beyond the data limit) counts as the whole load (at least
+        # 1 p.u.) for the marginal cost that sets VOLL
+        whole = max(float(np.sum(np.maximum(pd0[self.live], 0))), 1.0) * self.base
+        pmax_mw = np.where(self.pmax >= OPF_DATA_LIMIT, np.inf, gen[:, idx.PMAX])
+        mc = self.costs.marginal_cost_max(pmax_mw, whole)
         self.voll = float(voll) if voll is not None else max(1000.0, 10.0 * mc)   # $/MWh
         self.line_penalty = 0.25 * self.voll
         self.bes_deviation_penalty = 0.5 * self.voll
         self.solver = (solver or self.default_solver).upper()
-        self._build()
-        self.compiled = CompiledProblem(self.problem, self.solver, solver_settings)
+        # generators whose PMIN exceeds PMAX: every solve in which one is available fails
+        bad = np.flatnonzero(self.pmin > self.pmax)
+        self._limit_conflicts = bad
+        try:
+            self._build()
+        except GridoptError:
+            raise
+        except (ValueError, ArithmeticError) as exc:      # cvxpy's checks of the data
+            raise OPFError(f"the {self.formulation.upper()} OPF cannot be built from this "
+                           f"case: {type(exc).__name__}: {exc}") from exc
+        self.compiled = CompiledProblem(self.problem, self.solver, solver_settings,
+                                        memory_limit_gib=memory_limit_gib)
         self.acpf = ACPowerFlow(net)          # the AC check reuses its Jacobian layout
         self.out_of_service_rows = np.setdiff1d(np.arange(self.case.n_branch), net.branch_rows)
         # when islanded, the in-service local generator with the largest Pmax is the AC slack
@@ -187,6 +226,44 @@ class OPFModel:
         self.island_slack = int(local[np.argmax(self.pmax[local])]) if local.size else None
 
     # ------------------------------------------------------------------ building
+    def _check_data(self) -> None:
+        """Every number the problem is built from within +-OPF_DATA_LIMIT in the solver's
+        units (per unit, $/h); raises :class:`CaseDataError` naming the row and field."""
+        case, net = self.case, self.net
+        base = np.float64(self.base)
+        live = np.flatnonzero(self.live)
+        for col, name, unit in ((idx.PD, "PD", "MW"), (idx.QD, "QD", "MVAr"),
+                                (idx.GS, "GS", "MW at 1 p.u."), (idx.BS, "BS", "MVAr at 1 p.u.")):
+            raw = case.bus[live, col]
+            self._require(raw / base, raw, "bus", live, name, unit)
+        c, rows = self.costs, net.gen_rows
+        with np.errstate(over="ignore", invalid="ignore"):
+            for coeff, scale, name, unit in ((c.c2, base ** 2, "COST", "$/MW^2h (quadratic)"),
+                                             (c.c1, base, "COST", "$/MWh (linear)"),
+                                             (c.c0, 1.0, "COST", "$/h (constant)")):
+                self._require(coeff * scale, coeff, "gencost", rows, name, unit)
+            for k, m, b in zip(c.pwl_gens, c.pwl_slopes, c.pwl_intercepts):
+                slope = np.max(np.abs(m))
+                icpt = np.max(np.abs(b))
+                self._require(np.r_[slope * base, icpt], np.r_[slope, icpt], "gencost",
+                              np.full(2, rows[k]), "COST", "$/MWh, $/h (piecewise linear)")
+        self._require(net.rate_a, net.rate_a * base, "branch", net.branch_rows, "RATE_A", "MVA")
+        self._check_network_data()
+
+    def _check_network_data(self) -> None:
+        """The formulation's own network data (susceptances, admittances)."""
+
+    def _require(self, values: np.ndarray, raw: np.ndarray, matrix: str, rows: np.ndarray,
+                 name: str, unit: str) -> None:
+        """``|values| < OPF_DATA_LIMIT`` (solver units), else name the row's ``raw`` value."""
+        bad = ~(np.abs(values) < OPF_DATA_LIMIT)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            self.case._fail(matrix, int(rows[k]), name,
+                            f"{raw[k]:g} {unit} is {values[k]:g} in the OPF's units (per unit on "
+                            f"baseMVA = {self.base:g}, $/h): beyond what its solvers can "
+                            f"represent (|value| < {OPF_DATA_LIMIT:g})")
+
     def _upstream(self, spec: Sequence[int] | str | None) -> np.ndarray:
         """In-service generator positions that stand for the upstream-grid import."""
         net = self.net
@@ -426,6 +503,11 @@ class OPFModel:
         """
         x = self.set_parameters(dx=dx, pd_mw=pd_mw, qd_mvar=qd_mvar, bes_mw=bes_mw,
                                 soc_mwh=soc_mwh, export_mw=export_mw, islanded=islanded)
+        if self._limit_conflicts.size:
+            conflict = self._generator_conflict()
+            if conflict is not None:
+                raise OPFInfeasibleError(f"{self.formulation.upper()} OPF infeasible: {conflict}",
+                                         family="generator limits", status=cp.INFEASIBLE)
         out = self.compiled.solve()
         if out.status not in OK_STATUSES:
             self._raise_failure(out)
@@ -440,12 +522,29 @@ class OPFModel:
         if out.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
             raise OPFInfeasibleError(f"{self.formulation.upper()} OPF infeasible ({out.solver}): "
                                      f"{family}", family=family.split(":")[0], status=out.status)
+        why = f": {out.message}" if out.message else ""
         raise OPFSolverError(f"{self.formulation.upper()} OPF solve failed with status "
-                             f"'{out.status}' ({out.solver}, {out.iterations} iterations); "
+                             f"'{out.status}' ({out.solver}, {out.iterations} iterations{why}); "
                              f"suspect: {family}", status=out.status)
+
+    def _generator_conflict(self) -> str | None:
+        """The first available generator whose PMIN exceeds its PMAX, described, or None
+        (an upstream generator is unavailable, its limits scaled to 0, when islanded)."""
+        up = float(self._get(self.p_upstream))
+        for k in self._limit_conflicts:
+            if up == 0.0 and np.isin(k, self.upstream):
+                continue
+            r = int(self.net.gen_rows[k])
+            bus = int(self.case.bus_numbers[self.net.gen_bus[k]])
+            return (f"generator limits: generator row {r + 1} at bus {bus} has PMIN = "
+                    f"{self.pmin[k] * self.base:g} MW above PMAX = {self.pmax[k] * self.base:g} MW")
+        return None
 
     def _diagnose(self) -> str:
         """Name the constraint family that most plausibly makes the problem infeasible."""
+        conflict = self._generator_conflict()
+        if conflict is not None:
+            return conflict
         pd = float(np.sum(self._get(self.p_pd)))
         up = float(self._get(self.p_upstream))
         avail = np.ones(self.net.n_gen)

@@ -12,11 +12,25 @@ The map is checked once, at build time, against cvxpy's own ``get_problem_data``
 parameter values; if cvxpy's internal layout ever changes so that the check fails, the problem
 falls back to ``cvxpy.Problem.solve`` (still DPP-cached) and says so in ``fallback_reason``.
 Solvers other than OSQP and Clarabel always use that path.
+
+Memory: reading the tensors takes index arrays with one entry per row of cvxpy's
+``(n * n, p + 1)`` and ``(m * (n + 1), p + 1)`` parameter tensors (``n`` variables, ``m``
+constraint rows), so a build needs about ``BUILD_BYTES_PER_SLOT * (n^2 + m (n + 1))`` bytes
+whatever the sparsity (measured: 0.7-1.3 times that on case118 to case2869pegase, DC and SOCP).
+That estimate is made before compiling; a build above :data:`MEMORY_LIMIT_GIB` (default 8
+GiB; the environment variable ``GRIDOPT_OPF_MEMORY_GIB`` or the ``memory_limit_gib`` argument
+overrides it, ``inf`` disables the check) raises :class:`~gridopt.errors.OPFTooLargeError`
+instead of exhausting the machine, and so does a build that runs out of memory anyway.
+
+Failures are outcomes: an exception inside a solver library, problem data that are not finite
+(or beyond :data:`SOLVER_DATA_LIMIT`, which solvers treat as infinite) and a "solved" status
+with a non-finite solution all return ``status = "solver_error"`` with a ``message``.
 """
 
 from __future__ import annotations
 
 import functools
+import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -25,7 +39,17 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
+from gridopt.errors import OPFError, OPFTooLargeError
+
 FAST_SOLVERS = ("OSQP", "CLARABEL")
+
+# the build-memory limit (see the module docstring)
+MEMORY_LIMIT_GIB = 8.0
+MEMORY_LIMIT_ENV = "GRIDOPT_OPF_MEMORY_GIB"
+BUILD_BYTES_PER_SLOT = 20.0
+# problem data at or beyond this magnitude are refused before a solve: OSQP treats 1e30 as
+# infinite, and no solver's scaling recovers a problem spanning 1e20 and 1e-3
+SOLVER_DATA_LIMIT = 1e20
 
 # OSQP: a loose ADMM tolerance, then solution polishing (an exact solve on the detected active
 # set) gives optima exact to ~1e-11 on these strongly convex QPs in a fraction of the
@@ -56,6 +80,42 @@ class SolveOutcome:
     solver: str
     polished: bool | None = None     # OSQP: did solution polishing succeed
     refined: bool | None = None      # Clarabel: was the solve repeated with refinement on
+    message: str | None = None       # why a solve failed, when the status alone does not say
+    finite: bool = True              # is every primal value finite
+
+
+class _BadDataError(Exception):
+    """Problem data that no solver should be given (non-finite or beyond the data limit)."""
+
+
+def memory_limit_bytes(limit_gib: float | None = None) -> float:
+    """The build-memory limit in bytes: ``limit_gib``, else ``$GRIDOPT_OPF_MEMORY_GIB``, else
+    :data:`MEMORY_LIMIT_GIB` (``inf``: no limit)."""
+    source = "memory_limit_gib"
+    if limit_gib is None:
+        env = os.environ.get(MEMORY_LIMIT_ENV, "").strip()
+        source = MEMORY_LIMIT_ENV
+        try:
+            limit_gib = float(env) if env else MEMORY_LIMIT_GIB
+        except ValueError:
+            raise OPFError(f"{MEMORY_LIMIT_ENV}='{env}' is not a number of GiB") from None
+    limit = float(limit_gib)
+    if not limit > 0:
+        raise OPFError(f"{source} = {limit_gib} must be a positive number of GiB (inf: no "
+                       "limit)")
+    return limit * 2.0 ** 30
+
+
+def estimate_build_bytes(problem: cp.Problem) -> tuple[float, int, int]:
+    """``(bytes, n, m)``: the memory a fast-path build of ``problem`` needs (module
+    docstring), from its variable and constraint sizes, before anything is compiled."""
+    n = int(sum(v.size for v in problem.variables()))
+    m = int(sum(c.size for c in problem.constraints))
+    return BUILD_BYTES_PER_SLOT * (float(n) * n + float(m) * (n + 1)), n, m
+
+
+def _gib(x: float) -> str:
+    return f"{x / 2.0 ** 30:,.1f} GiB"
 
 
 @functools.lru_cache(maxsize=1)
@@ -82,7 +142,7 @@ class CompiledProblem:
     """``problem`` compiled for ``solver`` ("OSQP", "CLARABEL" or any cvxpy solver name)."""
 
     def __init__(self, problem: cp.Problem, solver: str = "OSQP",
-                 settings: dict | None = None) -> None:
+                 settings: dict | None = None, *, memory_limit_gib: float | None = None) -> None:
         self.problem = problem
         self.solver = solver.upper()
         self.settings = dict(settings or {})
@@ -98,8 +158,27 @@ class CompiledProblem:
             p.id: np.asarray(p.value, float) for p in self.parameters if p.value is not None}
         t0 = time.perf_counter()
         if self.solver in FAST_SOLVERS:
+            limit = memory_limit_bytes(memory_limit_gib)
+            need, n, m = estimate_build_bytes(problem)
+            if need > limit:
+                raise OPFTooLargeError(
+                    f"building this OPF would need about {_gib(need)} of memory (n = {n:,} "
+                    f"variables, m = {m:,} constraint rows: ~{BUILD_BYTES_PER_SLOT:g} bytes x "
+                    f"(n^2 + m (n + 1)) for cvxpy's parameter tensors), above the limit of "
+                    f"{_gib(limit)}; raise it with memory_limit_gib=... or "
+                    f"{MEMORY_LIMIT_ENV}=... if the machine has the memory, or reduce the case "
+                    "(every bus, isolated ones included, is a variable)",
+                    estimate_bytes=need, limit_bytes=limit)
             try:
                 self._compile()
+            except _BadDataError as exc:
+                raise OPFError(f"the OPF cannot be compiled: {exc}") from None
+            except MemoryError:
+                raise OPFTooLargeError(
+                    f"building this OPF ran out of memory (estimated {_gib(need)} for n = "
+                    f"{n:,} variables and m = {m:,} constraint rows, limit {_gib(limit)}): "
+                    "lower the limit to this machine's memory or reduce the case",
+                    estimate_bytes=need, limit_bytes=limit) from None
             except _LayoutMismatchError as exc:
                 self.fallback_reason = str(exc)
                 warnings.warn(f"cvxpy layout check failed ({exc}); using cvxpy's solve path",
@@ -111,12 +190,19 @@ class CompiledProblem:
         self.compile_time = time.perf_counter() - t0
         self._osqp = None
         self._clarabel = None
+        # the data Clarabel's solver was set up with: it equilibrates them once and rescales
+        # every update with that scaling, so a copy (pickle drops the solver) rebuilds from
+        # these and then updates, and solves exactly as the original does
+        self._clarabel_setup: tuple | None = None
         self._refine_on_failure = "iterative_refinement_enable" not in self.settings
 
     # ------------------------------------------------------------------ compilation
     def _compile(self) -> None:
         # enforce_dpp: a non-DPP problem would be recompiled on every solve, refuse it
-        data, _, _ = self.problem.get_problem_data(self.solver, enforce_dpp=True)
+        try:
+            data, _, _ = self.problem.get_problem_data(self.solver, enforce_dpp=True)
+        except (ValueError, ArithmeticError) as exc:     # cvxpy's data checks, overflows
+            raise _BadDataError(f"cvxpy: {exc}") from None
         prog = data["param_prob"]
         n = prog.x.size
         self.n = n
@@ -213,8 +299,19 @@ class CompiledProblem:
         return vec
 
     def data_arrays(self) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]:
-        """``(P values, q, d, A values, b)``: the value arrays on the fixed patterns."""
-        p, q, d, a, bv = np.split(self._map @ self.param_vector(), self._cuts[1:-1])
+        """``(P values, q, d, A values, b)``: the value arrays on the fixed patterns.
+
+        Raises ``_BadDataError`` if any value is not finite or reaches
+        :data:`SOLVER_DATA_LIMIT` (one vectorised check).
+        """
+        with np.errstate(over="ignore", invalid="ignore"):
+            vec = self._map @ self.param_vector()
+            ok = bool((np.abs(vec) < SOLVER_DATA_LIMIT).all())
+        if not ok:
+            bad = vec[~(np.abs(vec) < SOLVER_DATA_LIMIT)][0]
+            raise _BadDataError(f"the problem data hold {bad:g}: not finite or beyond "
+                                f"{SOLVER_DATA_LIMIT:g}, which solvers cannot represent")
+        p, q, d, a, bv = np.split(vec, self._cuts[1:-1])
         b = np.zeros(self.m)
         b[self._b_pos] = bv
         return p, q, float(d[0]), a, b
@@ -226,15 +323,60 @@ class CompiledProblem:
         P = sp.csc_matrix((p, self._P_indices, self._P_indptr), shape=(self.n, self.n))
         return P, q, d, A, b
 
+    # ------------------------------------------------------------------ copies
+    def __getstate__(self) -> dict:
+        """Pickle and deepcopy without the solver objects (OSQP's and Clarabel's are not
+        picklable): a copy rebuilds its solver at its first solve. Clarabel's is rebuilt from
+        the data it was first set up with and then updated, so a copy's results are the
+        original's to the last bit; an OSQP copy starts without the original's warm start
+        (the same optimum to solver tolerance)."""
+        state = self.__dict__.copy()
+        state["_clarabel"] = None
+        state["_osqp"] = None
+        return state
+
+    def reset_solver(self) -> None:
+        """Forget the solver objects: the next solve sets a new one up from the data of that
+        moment, so that what follows does not depend on what was solved before (the
+        environment calls this at every episode start: episodes are then bit-for-bit
+        reproducible from their seed, whatever ran before them)."""
+        self._osqp = None
+        self._clarabel = None
+        self._clarabel_setup = None
+
     # ------------------------------------------------------------------ solving
     def solve(self) -> SolveOutcome:
-        """Solve at the parameters' current values (no recompilation on any path)."""
+        """Solve at the parameters' current values (no recompilation on any path).
+
+        Never raises for the problem's data: bad data, an exception inside the solver library
+        and a "solved" answer that is not finite return ``status = "solver_error"`` with a
+        ``message`` (the solver object is then set up afresh at the next solve).
+        """
         t0 = time.perf_counter()
-        if self.fallback_reason is not None:
-            return self._solve_cvxpy(t0)
-        if self.solver == "OSQP":
-            return self._solve_osqp(t0)
-        return self._solve_clarabel(t0)
+        try:
+            if self.fallback_reason is not None:
+                out = self._solve_cvxpy(t0)
+            elif self.solver == "OSQP":
+                out = self._solve_osqp(t0)
+            else:
+                out = self._solve_clarabel(t0)
+        except _BadDataError as exc:
+            return self._failure(t0, str(exc))
+        except Exception as exc:         # OSQPException, ValueError, ... from the solver
+            self._osqp = self._clarabel = None
+            self._clarabel_setup = None
+            return self._failure(t0, f"{self.solver} raised {type(exc).__name__}: {exc}")
+        if out.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and not (
+                out.finite and np.isfinite(out.objective)):
+            out.message = (f"{out.solver} reported '{out.status}' but its solution or "
+                           f"objective ({out.objective:g}) is not finite")
+            out.status = cp.SOLVER_ERROR
+        return out
+
+    def _failure(self, t0: float, message: str) -> SolveOutcome:
+        nan = {v.id: np.full(v.size, np.nan) for v in self.variables}
+        return SolveOutcome(cp.SOLVER_ERROR, np.nan, nan, time.perf_counter() - t0, 0,
+                            self.solver, message=message)
 
     def _unpack(self, x: np.ndarray) -> dict[int, np.ndarray]:
         return {vid: x[col:col + size] for vid, (col, size) in self.var_cols.items()}
@@ -251,8 +393,9 @@ class CompiledProblem:
             opts = dict(OSQP_DEFAULTS)
             opts.update(self.settings)
             self._osqp_eps = (opts["eps_abs"], opts["eps_rel"])
-            self._osqp = osqp.OSQP()
-            self._osqp.setup(P, q, A, lo, hi, **opts)
+            solver = osqp.OSQP()
+            solver.setup(P, q, A, lo, hi, **opts)
+            self._osqp = solver              # kept only once set up
         else:
             mats = {}
             if self._P_par.size:
@@ -273,14 +416,20 @@ class CompiledProblem:
         x = np.asarray(res.x) if res.x is not None else np.full(self.n, np.nan)
         obj = float(info.obj_val + d) if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) else np.nan
         return SolveOutcome(status, obj, self._unpack(x), time.perf_counter() - t0,
-                            iters, "OSQP", polished=info.status_polish == 1)
+                            iters, "OSQP", polished=info.status_polish == 1,
+                            finite=bool(np.isfinite(x).all()))
 
     def _solve_clarabel(self, t0: float) -> SolveOutcome:
         import clarabel
 
         p, q, d, a, b = self.data_arrays()
+        fresh = False                 # set up from the current data: nothing to update
         if self._clarabel is None:
-            P, _, _, A, _ = self.data()
+            if self._clarabel_setup is None:
+                P, _, _, A, _ = self.data()
+                self._clarabel_setup = (P, q.copy(), A, b.copy())
+                fresh = True
+            P, q0, A, b0 = self._clarabel_setup
             st = clarabel.DefaultSettings()
             st.verbose = False
             st.presolve_enable = False
@@ -295,8 +444,8 @@ class CompiledProblem:
             if self._n_ineq:
                 cones.append(clarabel.NonnegativeConeT(self._n_ineq))
             cones.extend(clarabel.SecondOrderConeT(int(k)) for k in self._soc)
-            self._clarabel = clarabel.DefaultSolver(P, q, -A, b, cones, st)
-        else:
+            self._clarabel = clarabel.DefaultSolver(P, q0, -A, b0, cones, st)
+        if not fresh:
             mats = {}
             if self._P_par.size:
                 mats["P"] = (self._P_par, p[self._P_par])
@@ -317,7 +466,7 @@ class CompiledProblem:
         x = np.asarray(sol.x)
         obj = float(sol.obj_val + d) if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) else np.nan
         return SolveOutcome(status, obj, self._unpack(x), time.perf_counter() - t0,
-                            iters, "CLARABEL", refined=refined)
+                            iters, "CLARABEL", refined=refined, finite=bool(np.isfinite(x).all()))
 
     def _solve_cvxpy(self, t0: float) -> SolveOutcome:
         for p in self.parameters:
@@ -334,7 +483,9 @@ class CompiledProblem:
         iters = int(stats.num_iters) if stats is not None and stats.num_iters is not None else -1
         obj = float(self.problem.value) if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) \
             else np.nan
-        return SolveOutcome(status, obj, values, time.perf_counter() - t0, iters, self.solver)
+        finite = all(bool(np.isfinite(v).all()) for v in values.values())
+        return SolveOutcome(status, obj, values, time.perf_counter() - t0, iters, self.solver,
+                            finite=finite)
 
 
 class _LayoutMismatchError(Exception):

@@ -2,10 +2,12 @@
 
 Network model (MATPOWER's DC OPF): ``Bbus theta + Pbusinj = P_inj`` at every bus, with shunt
 conductances drawn at 1 p.u.; branch flows ``b_l (theta_f - theta_t - shift_l)`` limited by
-``rateA`` (soft: a penalised slack, reported); angle-difference limits where the case sets them
-(tighter than +-360 degrees); the reference angle fixed at its case value. The susceptances of
-D-FACTS lines are parameters, so a new ``dx`` is a re-solve, not a rebuild; all other lines'
-terms are constant matrices.
+``rateA`` (soft: a penalised slack, reported; 0, Inf or >= 1e10 MVA is no limit, as in
+MATPOWER); angle-difference limits where the case sets them (MATPOWER: 0, -360/+360 or beyond,
+and -Inf/+Inf, are no limit; ANGMIN = +Inf or ANGMAX = -Inf cannot be read); every reference
+angle fixed at its case value (MATPOWER's ``opf_setup``: all REF buses, e.g. one per island).
+The susceptances of D-FACTS lines are parameters, so a new ``dx`` is a re-solve, not a
+rebuild; all other lines' terms are constant matrices.
 """
 
 from __future__ import annotations
@@ -59,8 +61,9 @@ class DCOPF(OPFModel):
             inj_net = inj_net + A_d.T @ flows_d
         gs = net.case.bus[:, idx.GS] / self.base
         live = np.flatnonzero(self.live)             # isolated buses carry no balance
+        refs = net.bus_types.ref
         cons = [(self.p_injection - gs - inj_net)[live] == 0,
-                th[net.bus_types.ref[0]] == np.deg2rad(net.case.bus[net.bus_types.ref[0], idx.VA])]
+                th[refs] == np.deg2rad(net.case.bus[refs, idx.VA])]
         # soft line limits
         rate = net.rate_a
         penalty = 0.0
@@ -81,6 +84,8 @@ class DCOPF(OPFModel):
             self._limited[group] = (lines[lim], s)
         # angle-difference limits, only where the case sets them (MATPOWER: 0 means none)
         full = np.deg2rad(360.0)
+        # (the case's validation leaves only limits below +360 / above -360 degrees, and -Inf
+        # / +Inf, which the comparisons below treat as none)
         angmin = np.where(net.angmin == 0, -full, net.angmin)
         angmax = np.where(net.angmax == 0, full, net.angmax)
         ang = np.flatnonzero((angmin > -full) | (angmax < full))
@@ -94,6 +99,14 @@ class DCOPF(OPFModel):
                 cons.append(d[np.flatnonzero(has_hi)] <= hi[has_hi])
         self._A, self._b0 = A, b0
         return cons, penalty
+
+    def _check_network_data(self) -> None:
+        net = self.net
+        b0 = net.dc_susceptance()
+        rows = net.branch_rows
+        self._require(b0, net.x0, "branch", rows, "BR_X", "p.u. (a DC susceptance 1 / (x tap))")
+        self._require(b0 * net.shift_rad, net.case.branch[rows, idx.SHIFT], "branch", rows,
+                      "SHIFT", "degrees (its injection b shift)")
 
     def _set_network_parameters(self, x: np.ndarray) -> None:
         if self.dfacts_pos.size:

@@ -55,7 +55,8 @@ class SOCPOPF(OPFModel):
         wi = cp.Variable(npair, name="wi")
         self.w, self.wr, self.wi = w, wr, wi
         vmax, vmin = bus[:, idx.VMAX], bus[:, idx.VMIN]
-        cons = [w >= vmin ** 2, w <= vmax ** 2,
+        # VMAX = Inf is no upper limit (bound() leaves it out)
+        cons = bound(w, vmin ** 2, vmax ** 2) + [
                 cp.SOC(w[pf_bus] + w[pt_bus],
                        cp.vstack([2 * wr, 2 * wi, w[pf_bus] - w[pt_bus]]), axis=0)]
         # (bounds on wr, wi as PowerModels sets them are implied by the cone and w's bounds)
@@ -180,6 +181,12 @@ class SOCPOPF(OPFModel):
             cons.append(wi[k] <= cp.multiply(np.tan(amax[k]), wr[k]))
         return cons, penalty
 
+    def _check_network_data(self) -> None:
+        net = self.net
+        y = np.abs(np.vstack(net.branch_admittances())).max(axis=0)
+        self._require(y, net.x0, "branch", net.branch_rows, "BR_X",
+                      "p.u. (its admittance, with r, b and the tap)")
+
     def _set_network_parameters(self, x: np.ndarray) -> None:
         if self.dfacts_pos.size:
             d = self.dfacts_pos
@@ -213,12 +220,22 @@ class SOCPOPF(OPFModel):
         # adjacency with +d on f->t, -d on t->f; keep the pair index to read it back
         G = sp.csr_matrix((np.r_[np.arange(f.size), np.arange(f.size)] + 1,
                            (np.r_[f, t], np.r_[t, f])), shape=(nb, nb))
-        ref = int(self.net.bus_types.ref[0])
-        order, pred = breadth_first_order(G, ref, directed=False, return_predecessors=True)
+        va0 = np.deg2rad(self.net.case.bus[:, idx.VA])
         theta = np.full(nb, np.nan)
-        theta[ref] = np.deg2rad(self.net.case.bus[ref, idx.VA])
-        for node in order[1:]:
-            p = pred[node]
-            k = int(G[p, node]) - 1
-            theta[node] = theta[p] - d[k] if f[k] == p else theta[p] + d[k]
+        # from every reference bus (one per island, as MATPOWER allows), then from any bus
+        # still unreached (an island without a reference, an isolated bus: its case angle)
+        starts = list(self.net.bus_types.ref)
+        while starts:
+            start = int(starts.pop(0))
+            if not np.isnan(theta[start]):
+                continue
+            order, pred = breadth_first_order(G, start, directed=False,
+                                              return_predecessors=True)
+            theta[start] = va0[start]
+            for node in order[1:]:
+                p = pred[node]
+                k = int(G[p, node]) - 1
+                theta[node] = theta[p] - d[k] if f[k] == p else theta[p] + d[k]
+            if not starts:
+                starts = list(np.flatnonzero(np.isnan(theta))[:1])
         return theta

@@ -1,0 +1,165 @@
+"""One microgrid's actor-critic: a shared encoder ``E_Phi`` and private heads.
+
+The encoder maps the fixed-length observation of :mod:`fedrl.env.features` to an embedding;
+it has the same architecture and size in every microgrid, and it is the only part that is
+federated (:func:`encoder_vector` / :func:`load_encoder_vector` flatten it to the upload). The
+actor head is a Gaussian ``N(mu(h), diag(sigma^2))`` with a state-independent log standard
+deviation and the microgrid's own action size; the critic head maps the embedding to a value
+(or, with a centralised critic, the embeddings of every microgrid's observation).
+
+Actions live in a normalised box ``[-1, 1]^d``: :func:`to_env_action` clips a sample to the
+box and maps it affinely onto the environment's physical bounds. The log-probability is that of
+the unclipped sample (clipping outside the distribution, as CleanRL and SB3 do): the policy
+gradient stays that of a plain Gaussian, its entropy has a closed form, and an action at a
+bound (D-FACTS at +-20 %, ``alpha_iso`` at 1) is reachable with a finite mean, which a tanh
+squash would only approach.
+
+Initialisation follows the well-tested PPO details: orthogonal weights, gain ``sqrt(2)`` in
+hidden layers, 0.01 for the policy mean and 1 for the value output, zero biases.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+
+def layer(n_in: int, n_out: int, gain: float = math.sqrt(2.0)) -> nn.Linear:
+    lin = nn.Linear(n_in, n_out)
+    nn.init.orthogonal_(lin.weight, gain)
+    nn.init.zeros_(lin.bias)
+    return lin
+
+
+class Encoder(nn.Module):
+    """``obs_dim -> hidden -> ... -> embed`` with tanh: the federated part."""
+
+    def __init__(self, obs_dim: int, hidden: tuple[int, ...] = (128,), embed: int = 128):
+        super().__init__()
+        dims = (obs_dim, *hidden, embed)
+        mods: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            mods += [layer(a, b), nn.Tanh()]
+        self.net = nn.Sequential(*mods)
+        self.embed_dim = embed
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+
+class ActorHead(nn.Module):
+    """Private Gaussian policy head: ``mu = W2 tanh(W1 h) + b``, state-independent ``log_std``.
+
+    ``mean_init`` sets the output bias ``b``: the policy starts near that (normalised) action.
+    """
+
+    def __init__(self, embed: int, act_dim: int, hidden: int = 64,
+                 log_std_init: float = -0.5, mean_init: np.ndarray | None = None):
+        super().__init__()
+        out = layer(hidden, act_dim, 0.01)
+        if mean_init is not None:
+            with torch.no_grad():
+                out.bias.copy_(torch.as_tensor(np.asarray(mean_init, np.float32)))
+        self.net = nn.Sequential(layer(embed, hidden), nn.Tanh(), out)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std_init)))
+
+    def forward(self, h: torch.Tensor) -> Normal:
+        mu = self.net(h)
+        return Normal(mu, self.log_std.exp().expand_as(mu))
+
+
+class CriticHead(nn.Module):
+    """Private value head."""
+
+    def __init__(self, n_in: int, hidden: int = 64):
+        super().__init__()
+        self.net = nn.Sequential(layer(n_in, hidden), nn.Tanh(), layer(hidden, 1, 1.0))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).squeeze(-1)
+
+
+class ActorCritic(nn.Module):
+    """Encoder + private actor and critic heads of one microgrid (or of one gym agent).
+
+    ``critic_inputs`` is 1 for the paper's private critic (the MG's own embedding) or the
+    number of microgrids for a centralised critic that reads the embeddings of every MG's
+    observation (through this MG's encoder).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, *, hidden: tuple[int, ...] = (128,),
+                 embed: int = 128, head_hidden: int = 64, log_std_init: float = -0.5,
+                 critic_inputs: int = 1, mean_init: np.ndarray | None = None):
+        super().__init__()
+        self.encoder = Encoder(obs_dim, hidden, embed)
+        self.actor = ActorHead(embed, act_dim, head_hidden, log_std_init, mean_init)
+        self.critic = CriticHead(embed * critic_inputs, head_hidden)
+        self.obs_dim, self.act_dim, self.critic_inputs = obs_dim, act_dim, critic_inputs
+
+    def value(self, obs: torch.Tensor, critic_obs: torch.Tensor | None = None) -> torch.Tensor:
+        """``V`` of ``obs`` (``critic_obs``: ``(batch, M, obs_dim)`` for a central critic)."""
+        if self.critic_inputs == 1:
+            return self.critic(self.encoder(obs))
+        emb = self.encoder(critic_obs)                       # (batch, M, embed)
+        return self.critic(emb.flatten(start_dim=-2))
+
+    def act(self, obs: torch.Tensor, generator: torch.Generator | None = None,
+            deterministic: bool = False, critic_obs: torch.Tensor | None = None
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample (or take the mean of) the policy: ``(action, log_prob, value)``."""
+        h = self.encoder(obs)
+        dist = self.actor(h)
+        if deterministic:
+            a = dist.mean
+        else:
+            noise = torch.randn(dist.mean.shape, generator=generator, dtype=dist.mean.dtype)
+            a = dist.mean + dist.stddev * noise
+        v = self.critic(h) if self.critic_inputs == 1 else self.value(obs, critic_obs)
+        return a, dist.log_prob(a).sum(-1), v
+
+    def evaluate(self, obs: torch.Tensor, action: torch.Tensor,
+                 critic_obs: torch.Tensor | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(log_prob, entropy, value)`` of given actions (the PPO update's forward pass)."""
+        h = self.encoder(obs)
+        dist = self.actor(h)
+        v = self.critic(h) if self.critic_inputs == 1 else self.value(obs, critic_obs)
+        return dist.log_prob(action).sum(-1), dist.entropy().sum(-1), v
+
+
+def to_env_action(a: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """A normalised action (any real vector) clipped to ``[-1, 1]`` and mapped onto
+    ``[low, high]``."""
+    u = np.clip(np.asarray(a, float), -1.0, 1.0)
+    return low + 0.5 * (u + 1.0) * (high - low)
+
+
+def from_env_action(a: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """The normalised action of a physical one (the inverse of :func:`to_env_action`)."""
+    span = np.where(high > low, high - low, 1.0)
+    return 2.0 * (np.asarray(a, float) - low) / span - 1.0
+
+
+def encoder_vector(model: ActorCritic) -> np.ndarray:
+    """The encoder's parameters as one flat float32 vector (the federated upload)."""
+    return torch.nn.utils.parameters_to_vector(model.encoder.parameters()).detach().numpy() \
+        .astype(np.float32)
+
+
+def load_encoder_vector(model: ActorCritic, vec: np.ndarray) -> None:
+    """Overwrite the encoder's parameters with a flat vector (the broadcast)."""
+    t = torch.as_tensor(np.asarray(vec, np.float32))
+    n = sum(p.numel() for p in model.encoder.parameters())
+    if t.numel() != n:
+        raise ValueError(f"encoder vector has {t.numel()} entries, the encoder {n}")
+    # copied into the parameters' own storage (vector_to_parameters would make them views of
+    # the caller's array, and training would then write into it)
+    with torch.no_grad():
+        start = 0
+        for p in model.encoder.parameters():
+            p.copy_(t[start:start + p.numel()].view_as(p))
+            start += p.numel()

@@ -1,0 +1,149 @@
+"""N copies of the cluster environment stepped in lockstep, in worker processes.
+
+SuperSuit cannot vectorise this environment (its agents' action spaces differ in size), so this
+is ours: :class:`VectorCluster` starts ``n`` workers, each building its own environment from
+the same options and the same detector calibration (calibrated once, in the parent), and steps
+them together: ``reset(seeds)`` and ``step(actions)`` take and return one entry per copy.
+``n = 1`` runs the environment in this process, with the same interface.
+
+Workers are started with the ``spawn`` method: ``fork`` after torch has started its thread pool
+can deadlock a child for good (libgomp's state is copied mid-use; seen with SuperSuit's
+``concat_vec_envs_v1`` inside the detector's autoencoder training). Each worker limits BLAS and
+OpenMP to one thread (threadpoolctl): the environment's linear algebra is small, and two copies
+on two cores would otherwise fight over threads.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+from collections.abc import Sequence
+
+
+def _worker(conn, env_kwargs: dict) -> None:
+    try:
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(1)
+    except ImportError:                      # pragma: no cover - a dependency
+        pass
+    from fedrl.env import make_env
+    try:
+        env = make_env(**env_kwargs)
+    except Exception:                        # report the failure instead of hanging
+        conn.send(("error", traceback.format_exc()))
+        conn.close()
+        return
+    conn.send(("ready", None))
+    while True:
+        try:
+            cmd, data = conn.recv()
+        except EOFError:
+            break
+        try:
+            if cmd == "reset":
+                out = env.reset(seed=data)
+            elif cmd == "step":
+                out = env.step(data)
+            elif cmd == "call":
+                name, args = data
+                out = getattr(env, name)(*args)
+            elif cmd == "close":
+                conn.send(("ok", None))
+                break
+            else:
+                raise ValueError(f"unknown command {cmd!r}")
+            conn.send(("ok", out))
+        except Exception:
+            conn.send(("error", traceback.format_exc()))
+    conn.close()
+
+
+class WorkerError(RuntimeError):
+    """An environment raised in a worker process (the message carries its traceback)."""
+
+
+class VectorCluster:
+    """``n`` cluster environments built from ``env_kwargs`` (``make_env``'s arguments; pass the
+    calibration state so that no worker calibrates on its own)."""
+
+    def __init__(self, env_kwargs: dict, n: int = 1) -> None:
+        if n < 1:
+            raise ValueError(f"the number of environment copies must be >= 1, got {n}")
+        self.n = n
+        self.env_kwargs = dict(env_kwargs)
+        self._local = None
+        self._conns = []
+        self._procs = []
+        if n == 1:
+            from fedrl.env import make_env
+            self._local = make_env(**self.env_kwargs)
+            return
+        ctx = mp.get_context("spawn")
+        for _ in range(n):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(child, self.env_kwargs), daemon=True)
+            proc.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(proc)
+        for conn in self._conns:
+            self._receive(conn)
+
+    @property
+    def local(self):
+        """The in-process environment (``n = 1``), else None."""
+        return self._local
+
+    def _receive(self, conn):
+        status, payload = conn.recv()
+        if status == "error":
+            self.close()
+            raise WorkerError(f"an environment worker failed:\n{payload}")
+        return payload
+
+    def _broadcast(self, cmd: str, per_copy: Sequence) -> list:
+        for conn, data in zip(self._conns, per_copy):
+            conn.send((cmd, data))
+        return [self._receive(conn) for conn in self._conns]
+
+    def reset(self, seeds: Sequence[int]) -> list:
+        """``env.reset(seed=s)`` on every copy: a list of ``(obs, infos)``."""
+        if len(seeds) != self.n:
+            raise ValueError(f"{self.n} seeds needed, got {len(seeds)}")
+        if self._local is not None:
+            return [self._local.reset(seed=int(seeds[0]))]
+        return self._broadcast("reset", [int(s) for s in seeds])
+
+    def step(self, actions: Sequence[dict]) -> list:
+        """``env.step(a)`` on every copy: a list of 5-tuples."""
+        if len(actions) != self.n:
+            raise ValueError(f"{self.n} action dicts needed, got {len(actions)}")
+        if self._local is not None:
+            return [self._local.step(actions[0])]
+        return self._broadcast("step", list(actions))
+
+    def call(self, name: str, *args) -> list:
+        """A method of every copy's environment (e.g. ``islanding_statistics``)."""
+        if self._local is not None:
+            return [getattr(self._local, name)(*args)]
+        return self._broadcast("call", [(name, args)] * self.n)
+
+    def close(self) -> None:
+        for conn in self._conns:
+            try:
+                conn.send(("close", None))
+                conn.recv()
+            except (OSError, EOFError, BrokenPipeError):
+                pass
+            conn.close()
+        for proc in self._procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+        self._conns, self._procs = [], []
+
+    def __enter__(self) -> VectorCluster:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

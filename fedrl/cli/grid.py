@@ -1,0 +1,161 @@
+"""brfed pf and brfed opf: the grid core's one-step jobs."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from fedrl.cli.common import EXIT_FAILED, EXIT_OK, InputError, emit, load, pairs
+
+
+# ---------------------------------------------------------------------------- pf
+def cmd_pf(args: argparse.Namespace) -> int:
+    from gridopt import run_ac_pf
+
+    case = load(args.case)
+    res = run_ac_pf(case, enforce_q_limits=args.enforce_q_limits, tol=args.tol,
+                    max_iter=args.max_iter)
+    if args.json:
+        emit({
+            "case": case.name, "converged": bool(res.converged), "iterations": res.iterations,
+            "mismatch": float(res.mismatch), "bus": res.bus.tolist(), "vm": res.vm.tolist(),
+            "va_deg": res.va_deg.tolist(), "pg": res.pg.tolist(), "qg": res.qg.tolist(),
+            "pf": res.pf.tolist(), "qf": res.qf.tolist(), "pt": res.pt.tolist(),
+            "qt": res.qt.tolist(), "losses_mw": float(res.losses_mw),
+            "slack_bus": res.slack_bus, "q_limited_gen_rows": (res.q_limited + 1).tolist(),
+            "q_limit_infeasible": bool(res.q_limit_infeasible),
+        })
+    else:
+        state = "converged" if res.converged else "DID NOT CONVERGE"
+        print(f"{case.name}: AC power flow {state} in {res.iterations} iterations "
+              f"(max mismatch {res.mismatch:.2e} p.u.), losses {res.losses_mw:.3f} MW")
+        print(f"{'bus':>6} {'Vm (p.u.)':>10} {'Va (deg)':>10}")
+        for b, vm, va in zip(res.bus, res.vm, res.va_deg):
+            print(f"{b:>6d} {vm:>10.5f} {va:>10.4f}")
+    return EXIT_OK if res.converged else EXIT_FAILED
+
+
+# ---------------------------------------------------------------------------- opf
+def cmd_opf(args: argparse.Namespace) -> int:
+    from gridopt import BESUnit, DFactsLine
+    from gridopt.errors import OPFError
+    from gridopt.opf import FORMULATIONS
+
+    case = load(args.case)
+    dfacts = pairs(args.dfacts, "--dfacts")
+    bes_set = pairs(args.bes, "--bes")
+    export = pairs(args.export, "--export")
+    if len(export) > 1:
+        raise InputError("--export takes one BUS=MW pair (the boundary bus)")
+    for row, dx in dfacts.items():
+        if dx <= -1.0:
+            raise InputError(f"--dfacts {row}={dx}: the reactance change must be > -1 (x > 0)")
+    devices = [DFactsLine(row, dx_min=min(dx, 0.0), dx_max=max(dx, 0.0))
+               for row, dx in dfacts.items()]
+    units = [BESUnit(int(bus), e_mwh=args.bes_mwh, p_mw=args.bes_pmax) for bus in bes_set]
+    boundary, export_mw = (next(iter(export.items())) if export else (None, 0.0))
+    cls = FORMULATIONS[args.formulation]
+    opf = cls(case, dfacts=devices, bes=units, boundary_bus=boundary, solver=args.solver,
+              dt_h=args.dt)
+    soc = [args.soc * u.e_mwh for u in units]
+    try:
+        res = opf.solve(dx=list(dfacts.values()) or None, bes_mw=list(bes_set.values()) or None,
+                        soc_mwh=soc or None, export_mw=export_mw, islanded=args.islanded)
+    except OPFError as exc:
+        if args.json:
+            emit({"case": case.name, "status": getattr(exc, "status", "error"),
+                   "error": str(exc), "family": getattr(exc, "family", None)})
+        else:
+            print(f"brfed opf: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    out = res.to_dict(arrays=True)
+    out = {"case": case.name, "formulation": args.formulation, **out,
+           "dfacts": {str(k): v for k, v in dfacts.items()}, "boundary_bus": boundary,
+           "compile_time_s": opf.compiled.compile_time}
+    if args.plot:
+        from fedrl.plots import plot_opf
+        out["plot"] = str(plot_opf(case, res, args.plot))
+        if not args.json:
+            print(f"wrote {out['plot']}")
+    if args.json:
+        emit(out)
+        return EXIT_OK
+    _print_opf(case, res, args)
+    return EXIT_OK
+
+
+def _print_opf(case, res, args) -> None:
+    ac = res.ac_check
+    print(f"{case.name}: {args.formulation.upper()} OPF {res.status} with {res.solver} in "
+          f"{res.solve_time_s * 1e3:.1f} ms ({res.iterations} iterations)")
+    print(f"  operating cost {res.objective:.6f} $/h   penalties {res.penalty:.4f} $/h   "
+          f"load shed {res.shed_total_mw:.3f} MW   line slack {res.line_slack_mw.sum():.3f} MW")
+    print(f"  {'gen row':>7} {'bus':>5} {'Pg (MW)':>10}")
+    for k, pg in enumerate(res.pg):
+        print(f"  {k + 1:>7d} {int(case.gen[k, 0]):>5d} {pg:>10.3f}")
+    if len(res.bes.bus):
+        print(f"  {'BES bus':>7} {'asked':>8} {'dispatched':>10} {'moved':>8} {'SOC next':>9}")
+        b = res.bes
+        for i in range(len(b.bus)):
+            print(f"  {b.bus[i]:>7d} {b.setpoint_mw[i]:>8.3f} {b.p_mw[i]:>10.3f} "
+                  f"{b.deviation_mw[i]:>8.3f} {b.soc_next_mwh[i]:>9.3f}")
+    if ac is not None:
+        state = "converged" if ac.converged else f"DID NOT CONVERGE (mismatch {ac.mismatch:.2e})"
+        print(f"  AC check: {state}; V in [{ac.vm_min:.4f}, {ac.vm_max:.4f}] p.u., max loading "
+              f"{ac.max_loading_pct:.1f}%, losses {ac.losses_mw:.3f} MW, slack bus "
+              f"{ac.slack_bus} moved {ac.slack_shift_mw:+.3f} MW")
+        lo, hi = ac.v_band
+        if ac.violations:
+            print(f"  {len(ac.violations)} violation(s) of V in [{lo}, {hi}] p.u. or 100% "
+                  "loading:")
+            for v in ac.violations[:20]:
+                print(f"    {v.kind:<13} {v.element:<11} {v.value:.4f} (limit {v.limit})")
+            if len(ac.violations) > 20:
+                print(f"    ... and {len(ac.violations) - 20} more (see --json)")
+        else:
+            print(f"  no violations of V in [{lo}, {hi}] p.u. or 100% loading")
+
+
+def add_parsers(sub) -> None:
+    pf = sub.add_parser("pf", help="AC power flow (Newton-Raphson), MATPOWER runpf defaults",
+                        description="AC power flow with MATPOWER's runpf defaults: start from "
+                                    "the case's voltages, generator set-points from the case, "
+                                    "no Q-limit enforcement unless asked.")
+    pf.add_argument("case", metavar="CASE")
+    pf.add_argument("--json", action="store_true", help="print one JSON object")
+    pf.add_argument("--enforce-q-limits", action="store_true",
+                    help="convert generators that hit a Q limit to PQ and re-solve")
+    pf.add_argument("--tol", type=float, default=1e-8, help="max mismatch, p.u. (1e-8)")
+    pf.add_argument("--max-iter", type=int, default=10, help="Newton iterations (10)")
+    pf.set_defaults(func=cmd_pf)
+
+    op = sub.add_parser(
+        "opf", help="single-step OPF with MTD set-points, AC-checked",
+        description="Solve one OPF with moving-target-defence set-points (D-FACTS reactances, "
+                    "BES set-points, a boundary export, islanding) and check the dispatch with "
+                    "an AC power flow. Shedding and line overloads are soft (priced); the "
+                    "result shows them.",
+        epilog="Example: brfed opf case30 --dfacts 10=0.1,15=-0.2 --bes 10=1.5 --export 22=5")
+    op.add_argument("case", metavar="CASE")
+    op.add_argument("--formulation", choices=("dc", "socp"), default="dc",
+                    help="dc (B-theta QP) or socp (Jabr W-space relaxation); default dc")
+    op.add_argument("--solver", default=None,
+                    help="cvxpy solver name (default OSQP for dc, CLARABEL for socp)")
+    op.add_argument("--dfacts", metavar="BR=DX,...",
+                    help="D-FACTS changes: BR the 1-based branch row, DX the reactance change "
+                         "as a fraction of x0 (x = x0 (1 + DX))")
+    op.add_argument("--bes", metavar="BUS=MW,...",
+                    help="BES units at these buses with set-points in MW (+ discharge)")
+    op.add_argument("--bes-mwh", type=float, default=10.0, help="BES energy rating, MWh (10)")
+    op.add_argument("--bes-pmax", type=float, default=3.0, help="BES power limit, MW (3)")
+    op.add_argument("--soc", type=float, default=0.5,
+                    help="BES state of charge at the start, fraction of rating (0.5)")
+    op.add_argument("--dt", type=float, default=0.5, help="step length in hours (0.5)")
+    op.add_argument("--export", metavar="BUS=MW",
+                    help="net export at the boundary bus, MW (a load there; negative imports)")
+    op.add_argument("--islanded", action="store_true",
+                    help="upstream grid unavailable: no import at the slack bus")
+    op.add_argument("--plot", metavar="PNG",
+                    help="draw the AC check's voltage profile and branch loadings to this file")
+    op.add_argument("--json", action="store_true", help="print one JSON object")
+    op.set_defaults(func=cmd_opf)

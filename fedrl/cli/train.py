@@ -1,0 +1,307 @@
+"""brfed train and brfed evaluate: training the defender, and judging it against the baselines."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from fedrl.cli.common import (
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    InputError,
+    calibrate_with_progress,
+    check_writable,
+    emit,
+    json_safe,
+)
+
+# the options that make a run (None: the configuration's default, or the resumed run's)
+RUN_OPTIONS = ("preset", "mode", "rounds", "episodes", "aggregator", "byzantine", "byz_attack",
+               "byz_start", "dp_sigma", "dp_clip", "dp_delta", "seed", "critic", "beta")
+SPEED_OPTIONS = ("envs",)
+
+
+def _config(args: argparse.Namespace):
+    from fedrl.train.config import ConfigError, TrainConfig
+
+    given = {k: getattr(args, k) for k in RUN_OPTIONS + SPEED_OPTIONS
+             if getattr(args, k) is not None}
+    try:
+        base = TrainConfig.load(args.config).to_dict() if args.config else {}
+        return TrainConfig.from_dict({**base, **given}), given
+    except ConfigError as exc:
+        raise InputError(str(exc)) from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"--config {args.config}: {exc}") from None
+
+
+def _resume(args: argparse.Namespace, given: dict):
+    from fedrl.train.config import ConfigError, TrainConfig
+    from fedrl.train.runfolder import RunFolder, RunFolderError
+
+    run = RunFolder(args.resume)
+    try:
+        stored = run.read_config()["train"]
+        cfg = TrainConfig.from_dict(stored)
+    except (RunFolderError, ConfigError, KeyError, TypeError) as exc:
+        raise InputError(f"--resume {args.resume}: {exc}") from None
+    clash = {k: (v, stored.get(k)) for k, v in given.items()
+             if k in RUN_OPTIONS and stored.get(k) != v}
+    if clash:
+        what = ", ".join(f"--{k.replace('_', '-')} {a!r} (the run has {b!r})"
+                         for k, (a, b) in clash.items())
+        raise InputError(f"--resume {args.resume} is a run of another configuration: {what}")
+    if "envs" in given:
+        cfg.envs = given["envs"]
+        cfg.validate()
+    return run, cfg
+
+
+def _bar_text(row: dict) -> str:
+    m = row["mean"]
+    eps = row.get("epsilon")
+    text = (f"R {row['mean_reward']:.1f} stl {m['stealthy_burst_recall']:.2f} "
+            f"FPR {m['fpr']:.3f}")
+    return text + (f" eps {eps:.3g}" if eps is not None else "")
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from fedrl.train.runfolder import RunFolder, RunFolderError
+
+    cfg, given = _config(args)
+    if args.resume and args.out:
+        raise InputError("--resume continues a run in its own folder: do not also pass --out")
+    if args.eval_episodes is not None and args.eval_episodes < 0:
+        raise InputError("--eval-episodes must be >= 0")
+    writer = None
+    if args.tensorboard:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            raise InputError("--tensorboard needs TensorBoard: pip install "
+                             "'brfedmappo[tensorboard]'") from None
+    if args.resume:
+        run, cfg = _resume(args, given)
+        try:
+            latest = run.latest_checkpoint()
+        except RunFolderError as exc:
+            raise InputError(str(exc)) from None
+        cal_path = run.root / "calibration.json"
+        if not cal_path.exists():
+            raise InputError(f"--resume {run.root}: calibration.json is missing")
+        calibration = json.loads(cal_path.read_text())
+    else:
+        out = args.out or f"runs/{cfg.preset}-{cfg.mode}-seed{cfg.seed}-" \
+                          f"{time.strftime('%Y%m%d-%H%M%S')}"
+        run = RunFolder(out)
+        try:
+            run.check_fresh()
+        except RunFolderError as exc:
+            raise InputError(str(exc)) from None
+        latest = None
+        from fedrl.env import make_env
+        env = make_env(cfg.preset, seed=cfg.seed, **cfg.env)
+        calibrate_with_progress(env, quiet=args.quiet)
+        calibration = env.calibration_state()
+        (run.root / "calibration.json").write_text(json.dumps(calibration))
+        run.write_config(cfg.to_dict(), {"command": sys.argv[1:]})
+    from fedrl.train.loop import Trainer
+
+    trainer = Trainer(cfg, run, calibration=calibration)
+    start = 0
+    if latest is not None:
+        start, state = latest
+        trainer.load_state_dict(state)
+        run.truncate_metrics(start)
+    if args.tensorboard:
+        writer = SummaryWriter(str(run.root / "tensorboard"))
+    bar = tqdm(total=cfg.rounds, initial=start, desc=f"training {cfg.preset} {cfg.mode}",
+               unit="round", file=sys.stderr, disable=args.quiet, dynamic_ncols=True)
+
+    def on_round(row: dict) -> None:
+        bar.set_postfix_str(_bar_text(row), refresh=False)
+        bar.update(1)
+        if writer is not None:
+            r = row["round"]
+            writer.add_scalar("reward/mean_episodic", row["mean_reward"], r)
+            for key in ("stealthy_burst_recall", "sparse_burst_recall", "fpr", "eta_q"):
+                writer.add_scalar(f"detection/{key}", row["mean"][key], r)
+            if row.get("epsilon") is not None:
+                writer.add_scalar("privacy/epsilon", row["epsilon"], r)
+    trainer.on_round = on_round
+    try:
+        trainer.train()
+    except KeyboardInterrupt:
+        bar.close()
+        trainer.close()
+        done = trainer.rounds_done
+        print(f"brfed train: interrupted; {done} of {cfg.rounds} rounds are checkpointed in "
+              f"{run.root}. Continue with: brfed train --resume {run.root}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+    trainer.close()
+    from fedrl.plots import plot_training_curves
+    rows = run.read_metrics()
+    plot_training_curves(rows, run.root / "curves.png",
+                         f"{cfg.preset}, mode {cfg.mode}, {cfg.aggregator}, seed {cfg.seed}")
+    n_eval = 10 if args.eval_episodes is None else args.eval_episodes
+    result = None
+    if n_eval:
+        result = _evaluate(run, n_eval, None, quiet=args.quiet)
+        (run.root / "evaluation.json").write_text(json.dumps(json_safe(result), indent=2))
+    if args.json:
+        emit({"run": str(run.root), "rounds": len(rows), "metrics": rows[-1] if rows else None,
+              "evaluation": result})
+        return EXIT_OK
+    print(f"trained {cfg.rounds} rounds in {run.root} (metrics.jsonl, curves.png, "
+          f"final/model.pt)")
+    if result is not None:
+        _print_evaluation(result)
+        print(f"evaluation written to {run.root / 'evaluation.json'}")
+    return EXIT_OK
+
+
+def _evaluate(run, episodes: int, seed: int | None, quiet: bool) -> dict:
+    from tqdm import tqdm
+
+    from fedrl.train.evaluate import BASELINES, EVAL_SEED, evaluate
+    from fedrl.train.runfolder import RunFolderError
+
+    try:
+        final = run.load_final()
+    except RunFolderError as exc:
+        raise InputError(str(exc)) from None
+    with tqdm(total=1 + len(BASELINES), desc="evaluating", unit="policy", file=sys.stderr,
+              disable=quiet, leave=False) as bar:
+        return evaluate(final, episodes=episodes, seed=EVAL_SEED if seed is None else seed,
+                        progress=lambda name: bar.update(1))
+
+
+def _print_evaluation(result: dict) -> None:
+    print(f"{result['preset']} ({result['mode']}), {result['episodes']} held-out episodes "
+          f"from seed {result['seed']}, mean over the microgrids:")
+    head = (f"{'policy':>10} {'reward':>8} {'recall':>7} {'stl.bur':>8} {'spr.bur':>8} "
+            f"{'prec.':>6} {'FPR':>6} {'eta_q':>6} {'dC %':>6} {'shed MWh':>9} {'islanded':>9}")
+    print(head)
+    for name, p in result["policies"].items():
+        print(f"{name:>10} {p['mean_reward']:>8.3f} {p['step_recall']:>7.3f} "
+              f"{p['stealthy_burst_recall']:>8.3f} {p['sparse_burst_recall']:>8.3f} "
+              f"{p['precision']:>6.3f} {p['mean_fpr']:>6.3f} {p['eta_q']:>6.3f} "
+              f"{p['delta_cost_pct']:>6.1f} {p['shed_mwh']:>9.2f} "
+              f"{p['islanded_fraction']:>9.2f}")
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from fedrl.train.runfolder import RunFolder
+
+    if args.episodes < 1:
+        raise InputError("--episodes must be >= 1")
+    if args.plot:
+        check_writable(args.plot, "--plot")
+    run = RunFolder(args.run)
+    if not run.root.is_dir():
+        raise InputError(f"{args.run} is not a run folder")
+    result = _evaluate(run, args.episodes, args.seed, quiet=args.json)
+    if args.plot:
+        from fedrl.plots import plot_evaluation
+        result["plot"] = str(plot_evaluation(result, args.plot))
+    if args.json:
+        emit(result)
+        return EXIT_OK
+    _print_evaluation(result)
+    if args.plot:
+        print(f"wrote {result['plot']}")
+    return EXIT_OK
+
+
+def add_parsers(sub) -> None:
+    tr = sub.add_parser(
+        "train", help="train the defender: federated MAPPO (Algorithm 1)",
+        description="Train every microgrid's defender: a shared encoder federated across the "
+                    "microgrids and private actor and critic heads, PPO on each MG's own "
+                    "transitions, the server aggregating the encoder updates with a "
+                    "Byzantine-resilient rule (Algorithm 1 of the paper). Writes a run folder "
+                    "(config.json, calibration.json, metrics.jsonl and .csv, checkpoints/ after "
+                    "every round, final/model.pt, curves.png) and ends with the evaluation of "
+                    "the trained policy against the baselines on held-out episodes.",
+        epilog="The defaults are the paper's: ieee30, 100 rounds, reward-weighted aggregation, "
+               "4 episodes of 48 steps per round (about 3 minutes on 2 cores). Example: "
+               "brfed train --rounds 20 --out runs/try. Ctrl-C stops after writing nothing "
+               "more than the last finished round's checkpoint; --resume continues it. A run "
+               "is a function of its configuration and seed: resumed, or with more --envs, "
+               "it gives the same numbers.")
+    tr.add_argument("--preset", choices=("ieee30", "ieee118"), default=None,
+                    help="the cluster (ieee30)")
+    tr.add_argument("--mode", choices=("fl", "local", "central"), default=None,
+                    help="fl: federated encoder (default); local: each MG its own encoder, no "
+                         "federation (the paper's Non-FL); central: one encoder trained on "
+                         "every MG's data (an upper bound that gives up privacy)")
+    tr.add_argument("--rounds", type=int, default=None, help="federation rounds R (100)")
+    tr.add_argument("--episodes", type=int, default=None,
+                    help="episodes per round E_ep (4), each K = 48 steps")
+    tr.add_argument("--aggregator", default=None,
+                    choices=("fedavg", "median", "trimmed_mean", "krum", "reward_weighted"),
+                    help="the server's rule (reward_weighted)")
+    tr.add_argument("--beta", type=float, default=None,
+                    help="trim ratio of trimmed_mean and reward_weighted (0.25)")
+    tr.add_argument("--byzantine", type=int, default=None,
+                    help="Byzantine clients, the last MGs (0)")
+    tr.add_argument("--byz-attack", default=None, dest="byz_attack",
+                    choices=("scaled", "gaussian", "sign_flip", "alie", "ipm", "score_lying",
+                             "label_flip"), help="their attack (scaled)")
+    tr.add_argument("--byz-start", type=int, default=None, dest="byz_start",
+                    help="the first round they attack in (0)")
+    tr.add_argument("--dp-sigma", type=float, default=None, dest="dp_sigma",
+                    help="DP noise std of eq:dp_clip on every upload (0: off; the paper's "
+                         "0.01)")
+    tr.add_argument("--dp-clip", type=float, default=None, dest="dp_clip",
+                    help="DP clipping norm C (0.5)")
+    tr.add_argument("--dp-delta", type=float, default=None, dest="dp_delta",
+                    help="delta of the reported epsilon (1e-5)")
+    tr.add_argument("--critic", choices=("private", "central"), default=None,
+                    help="private: each MG's critic reads its own embedding (the paper's, "
+                         "default); central: MAPPO's centralised critic over every MG's "
+                         "observation (not structurally private)")
+    tr.add_argument("--seed", type=int, default=None, help="the run's seed (0)")
+    tr.add_argument("--envs", type=int, default=None,
+                    help="environment copies stepped in parallel worker processes (1); "
+                         "--episodes must be a multiple")
+    tr.add_argument("--config", metavar="FILE",
+                    help="a TOML or JSON file of training options (command-line options win)")
+    tr.add_argument("--out", metavar="DIR",
+                    help="the run folder (default runs/PRESET-MODE-seedS-DATE); never "
+                         "overwritten")
+    tr.add_argument("--resume", metavar="DIR",
+                    help="continue the run in DIR from its last finished round")
+    tr.add_argument("--eval-episodes", type=int, default=None, dest="eval_episodes",
+                    help="held-out episodes of the final evaluation (10; 0 skips it)")
+    tr.add_argument("--tensorboard", action="store_true",
+                    help="also write TensorBoard event files (needs the tensorboard extra)")
+    tr.add_argument("--quiet", action="store_true", help="no progress bars")
+    tr.add_argument("--json", action="store_true",
+                    help="print one JSON object (the run folder, the last round's metrics, "
+                         "the evaluation)")
+    tr.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser(
+        "evaluate", help="evaluate a trained run against the baselines",
+        description="Run the trained defender (its mean action) and the scripted baselines "
+                    "(zero: no MTD; random; max_mtd: every D-FACTS device at +-20 %% every "
+                    "step; eta_rule: MTD and islanding while the anomaly score is high) on "
+                    "the same held-out episodes: per-MG detection metrics, cost increment, "
+                    "shed energy and islanding statistics.")
+    ev.add_argument("run", metavar="RUN", help="a run folder written by brfed train")
+    ev.add_argument("--episodes", type=int, default=10, help="held-out episodes (10)")
+    ev.add_argument("--seed", type=int, default=None,
+                    help="the first held-out episode seed (default 1000003, never used in "
+                         "training)")
+    ev.add_argument("--plot", metavar="PNG", help="bar charts of the policies side by side")
+    ev.add_argument("--json", action="store_true", help="print one JSON object")
+    ev.set_defaults(func=cmd_evaluate)

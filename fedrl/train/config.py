@@ -1,0 +1,142 @@
+"""What a training run is built from: :class:`TrainConfig`, the paper's values as defaults.
+
+Paper (Algorithm 1, Experimental Setup): R = 100 rounds, K = 48 steps, minibatch 64, 10 PPO
+epochs, actor lr 3e-4, critic lr 1e-3, gamma 0.99, GAE lambda 0.95, clip 0.2, entropy 0.01,
+value 0.5, max grad norm 0.5, trim ratio beta = 0.25, sigma_DP = 0.01. Ours where it is silent
+(each measured or standard, see the README): ``episodes`` (E_ep) = 4 per round, an encoder of
+one hidden layer of 128 and a 128 embedding, heads of 64, initial log-std -0.5, Adam eps 1e-5,
+orthogonal init, per-minibatch advantage normalisation, value clipping, a running observation
+normaliser private to each MG.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from fedrl.agent.ppo import PPOConfig
+
+MODES = ("fl", "local", "central")
+CRITICS = ("private", "central")
+RULES = ("fedavg", "median", "trimmed_mean", "krum", "reward_weighted")
+BYZ_ATTACKS = ("scaled", "gaussian", "sign_flip", "alie", "ipm", "score_lying", "label_flip")
+PRESETS = ("ieee30", "ieee118")
+
+
+class ConfigError(ValueError):
+    """A training configuration that cannot run (the message names the field)."""
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "ieee30"
+    mode: str = "fl"
+    rounds: int = 100
+    episodes: int = 4
+    aggregator: str = "reward_weighted"
+    beta: float = 0.25                 # trim ratio of trimmed_mean and reward_weighted
+    krum_f: int = 1
+    byzantine: int = 0                 # how many clients attack (the last ones)
+    byz_attack: str = "scaled"
+    byz_start: int = 0                 # the first round they attack in
+    dp_sigma: float = 0.0              # 0: no DP noise
+    dp_clip: float = 0.5
+    dp_delta: float = 1e-5
+    seed: int = 0
+    envs: int = 1
+    critic: str = "private"
+    hidden: tuple[int, ...] = (128,)
+    embed: int = 128
+    head_hidden: int = 64
+    log_std_init: float = -0.5
+    torch_threads: int = 1
+    reward_window: int = 1             # R_i: the client's mean step reward over this many rounds
+    env: dict = field(default_factory=dict)    # make_env overrides
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.ppo, dict):
+            self.ppo = PPOConfig(**self.ppo)
+        self.hidden = tuple(int(h) for h in self.hidden)
+        self.validate()
+
+    def validate(self) -> None:
+        def need(ok: bool, msg: str) -> None:
+            if not ok:
+                raise ConfigError(msg)
+        need(self.preset in PRESETS, f"preset must be one of {', '.join(PRESETS)}, got "
+                                     f"{self.preset!r}")
+        need(self.mode in MODES, f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        need(self.critic in CRITICS, f"critic must be private or central, got {self.critic!r}")
+        need(self.aggregator in RULES, f"aggregator must be one of {', '.join(RULES)}, got "
+                                       f"{self.aggregator!r}")
+        need(self.byz_attack in BYZ_ATTACKS, f"byz-attack must be one of "
+                                             f"{', '.join(BYZ_ATTACKS)}, got {self.byz_attack!r}")
+        need(isinstance(self.rounds, int) and self.rounds >= 1,
+             f"rounds must be >= 1, got {self.rounds}")
+        need(isinstance(self.episodes, int) and self.episodes >= 1,
+             f"episodes must be >= 1, got {self.episodes}")
+        need(isinstance(self.envs, int) and self.envs >= 1, f"envs must be >= 1, got "
+                                                            f"{self.envs}")
+        need(self.episodes % self.envs == 0,
+             f"episodes ({self.episodes}) must be a multiple of envs ({self.envs}): every "
+             "copy runs the same number of episodes")
+        need(0 <= self.byzantine < 4, f"byzantine must be in [0, 3] (4 clients), got "
+                                      f"{self.byzantine}")
+        need(self.byzantine == 0 or self.mode == "fl",
+             "Byzantine clients attack the federation: they need mode fl")
+        need(self.byz_start >= 0, "byz-start must be >= 0")
+        need(0 <= self.beta < 0.5, f"beta must be in [0, 0.5), got {self.beta}")
+        need(self.dp_sigma >= 0 and self.dp_sigma == self.dp_sigma and
+             self.dp_sigma != float("inf"), f"dp-sigma must be finite and >= 0, got "
+                                            f"{self.dp_sigma}")
+        need(self.dp_clip > 0 and self.dp_clip != float("inf"),
+             f"dp-clip must be positive and finite, got {self.dp_clip}")
+        need(0 < self.dp_delta < 1, f"dp-delta must be in (0, 1), got {self.dp_delta}")
+        need(self.reward_window >= 1, "reward_window must be >= 1")
+        need(self.torch_threads >= 1, "torch_threads must be >= 1")
+        need(self.embed >= 1 and all(h >= 1 for h in self.hidden) and self.head_hidden >= 1,
+             "network sizes must be >= 1")
+        from fedrl.env import EnvConfig
+        known = {f.name for f in fields(EnvConfig)} - {"preset", "seed", "calibration"}
+        unknown = set(self.env) - known
+        need(not unknown, f"unknown environment options {sorted(unknown)}")
+
+    # ------------------------------------------------------------------ persistence
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"unknown training options {sorted(unknown)}")
+        return cls(**d)
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrainConfig:
+        """From a run folder's ``config.json`` or a TOML/JSON file of these fields."""
+        p = Path(path)
+        text = p.read_text()
+        if p.suffix == ".toml":
+            import tomllib
+            data = tomllib.loads(text)
+        else:
+            data = json.loads(text)
+        return cls.from_dict(data.get("train", data))
+
+    def key(self) -> str:
+        """A hash of everything that changes the result (not ``envs`` or ``torch_threads``,
+        which change only the speed): studies reuse finished runs by it."""
+        d = self.to_dict()
+        for k in ("envs", "torch_threads"):
+            d.pop(k)
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+    def client_names(self) -> list[str]:
+        return [f"mg_{i + 1}" for i in range(4)]

@@ -1,0 +1,433 @@
+"""Algorithm 1, in process: federated MAPPO with a shared encoder and private heads.
+
+One round ``r``:
+
+1. the server's encoder ``Phi^r`` is loaded into every client (mode ``fl``; ``local`` keeps
+   each client's own, ``central`` has one encoder for all);
+2. all microgrids act in the cluster environment for ``E_ep`` episodes of ``K`` steps (over
+   ``envs`` copies in lockstep), each client sampling its own Gaussian policy on its own
+   observation, normalised by its private running statistics;
+3. each client computes GAE on its own transitions (bootstrapping at the K-step truncation)
+   and runs the PPO update (10 epochs, minibatch 64);
+4. each client reports its encoder update ``Delta Phi_i`` (flattened; clipped and noised per
+   ``eq:dp_clip`` when DP is on), its windowed mean reward ``R_i``, its round's detection
+   quality ``eta_q,i = F1 (1 - FPR)`` and its sample count ``n_i``; Byzantine clients corrupt
+   theirs (:mod:`fedrl.byzantine`; ``label_flip`` trains on negated rewards);
+5. the server aggregates with ``make_aggregator(rule)``, ``Phi^{r+1} = Phi^r + update``,
+   advances the DP accountant, and the round's metrics and checkpoint are written.
+
+Everything random is a function of the run's seed and the round (episode seeds, action noise,
+minibatch order, DP noise, Byzantine noise), never of a stream carried from round to round:
+so a run resumed from its checkpoint continues exactly as the uninterrupted one, and the
+number of environment copies changes the speed, not the result.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from detection import detection_metrics
+from fedrl.agent.networks import (
+    ActorCritic,
+    encoder_vector,
+    from_env_action,
+    load_encoder_vector,
+    to_env_action,
+)
+from fedrl.agent.normalizer import RunningMeanStd
+from fedrl.agent.ppo import RolloutBuffer, make_optimizer, ppo_update
+from fedrl.agent.vector import VectorCluster
+from fedrl.aggregation import ClientReport, make_aggregator
+from fedrl.byzantine import ByzantineClient, ByzantineSchedule, flip_rewards
+from fedrl.privacy import PrivacyAccountant, privatize
+from fedrl.train.config import ConfigError, TrainConfig
+from fedrl.train.runfolder import RunFolder
+
+
+def _seed(*parts: int) -> int:
+    """A 63-bit seed from integers (numpy's SeedSequence: independent streams)."""
+    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(2, np.uint64)[0]
+               >> np.uint64(1))
+
+
+STREAM_EPISODE, STREAM_ACTION, STREAM_MINIBATCH, STREAM_SERVER, STREAM_INIT = range(5)
+
+
+@dataclass
+class Client:
+    """One microgrid's learner: its model, optimiser and private normaliser."""
+
+    name: str
+    index: int
+    model: ActorCritic
+    optimizer: torch.optim.Optimizer | None
+    obs_rms: RunningMeanStd
+    low: np.ndarray
+    high: np.ndarray
+
+    @property
+    def act_dim(self) -> int:
+        return self.low.size
+
+
+def _plain(obj):
+    """JSON-ready copy of a diagnostics value (numpy scalars and arrays to Python)."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def serialize_upload(update: np.ndarray, report: ClientReport) -> bytes:
+    """What a client sends: the flat float32 encoder update and its three scalars."""
+    head = np.array([report.reward, report.quality, report.n_samples], np.float64)
+    return np.asarray(update, np.float32).tobytes() + head.tobytes()
+
+
+class Trainer:
+    """The round loop of Algorithm 1 over one run folder (``run=None``: in memory only)."""
+
+    def __init__(self, cfg: TrainConfig, run: RunFolder | None = None, *,
+                 calibration: dict | None = None,
+                 on_round: Callable[[dict], None] | None = None) -> None:
+        if cfg.episodes % cfg.envs:
+            raise ConfigError(f"episodes ({cfg.episodes}) must be a multiple of envs "
+                              f"({cfg.envs}): every copy runs the same number of episodes")
+        self.cfg = cfg
+        self.run = run
+        self.on_round = on_round
+        torch.set_num_threads(cfg.torch_threads)
+        self.env_kwargs = {"preset": cfg.preset, "seed": cfg.seed, **cfg.env}
+        if calibration is None:
+            from fedrl.env import make_env
+            probe = make_env(**self.env_kwargs)
+            probe.reset(seed=cfg.seed)
+            calibration = probe.calibration_state()
+        self.calibration = calibration
+        self.vec = VectorCluster({**self.env_kwargs, "calibration": calibration}, cfg.envs)
+        self._spaces()
+        self.clients = self._make_clients()
+        self.global_vec = encoder_vector(self.clients[0].model) if cfg.mode == "fl" else None
+        self.accountant = PrivacyAccountant() if cfg.dp_sigma > 0 else None
+        params = {"trimmed_mean": {"beta": cfg.beta}, "reward_weighted": {"beta": cfg.beta},
+                  "krum": {"f": cfg.krum_f}}.get(cfg.aggregator, {})
+        self.aggregate = make_aggregator(cfg.aggregator, **params)
+        n = len(self.clients)
+        self.byzantine = ByzantineSchedule([ByzantineClient(i, cfg.byz_attack, cfg.byz_start)
+                                            for i in range(n - cfg.byzantine, n)])
+        self.rounds_done = 0
+        self.reward_history: list[list[float]] = [[] for _ in self.clients]
+        self.last_uploads: list[bytes] = []
+
+    # ------------------------------------------------------------------ setup
+    def _spaces(self) -> None:
+        from fedrl.env import make_env
+        env = self.vec.local or make_env(**self.env_kwargs, calibration=self.calibration)
+        self.agents = list(env.possible_agents)
+        self.obs_dim = int(env.observation_space(self.agents[0]).shape[0])
+        self.bounds = {a: (env.mgs[i].low.copy(), env.mgs[i].high.copy())
+                       for i, a in enumerate(self.agents)}
+        self.k_steps = env.config.k_steps
+        self.dt_h = env.cluster.dt_h
+
+    def _make_clients(self) -> list[Client]:
+        cfg = self.cfg
+        crit = len(self.agents) if cfg.critic == "central" else 1
+        models = []
+        shared = None
+        for i, a in enumerate(self.agents):
+            low, high = self.bounds[a]
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(_seed(cfg.seed, STREAM_INIT, i))
+                # the policy starts at the operator's status quo: no MTD, no BES or tie
+                # request, connected (alpha_iso = 0, the bottom of its range)
+                null = from_env_action(np.zeros(low.size), low, high)
+                m = ActorCritic(self.obs_dim, low.size, hidden=cfg.hidden, embed=cfg.embed,
+                                head_hidden=cfg.head_hidden, log_std_init=cfg.log_std_init,
+                                critic_inputs=crit, mean_init=null)
+            if cfg.mode == "central":
+                if shared is None:
+                    shared = m.encoder
+                m.encoder = shared
+            models.append(m)
+        if cfg.mode == "fl":                      # every client starts from the server's Phi^0
+            phi0 = encoder_vector(models[0])
+            for m in models[1:]:
+                load_encoder_vector(m, phi0)
+        clients = []
+        joint = make_optimizer(models, cfg.ppo) if cfg.mode == "central" else None
+        for i, (a, m) in enumerate(zip(self.agents, models)):
+            low, high = self.bounds[a]
+            opt = joint if joint is not None else make_optimizer([m], cfg.ppo)
+            clients.append(Client(a, i, m, opt, RunningMeanStd((self.obs_dim,)), low, high))
+        self.joint_optimizer = joint
+        return clients
+
+    # ------------------------------------------------------------------ one round
+    def _collect(self, r: int) -> tuple[list[RolloutBuffer], list[list[dict]], list[np.ndarray]]:
+        """``E_ep`` episodes over the env copies; per client its buffer, infos and raw obs."""
+        cfg, n_env = self.cfg, self.cfg.envs
+        bufs = [RolloutBuffer() for _ in self.clients]
+        infos: list[list[dict]] = [[] for _ in self.clients]
+        raw: list[list[np.ndarray]] = [[] for _ in self.clients]
+        central = cfg.critic == "central"
+        for start in range(0, cfg.episodes, n_env):
+            eps = list(range(start, start + n_env))
+            seeds = [_seed(cfg.seed, STREAM_EPISODE, r, e) for e in eps]
+            obs = [o for o, _ in self.vec.reset(seeds)]
+            gens = [[torch.Generator().manual_seed(_seed(cfg.seed, STREAM_ACTION, r, e, c.index))
+                     for c in self.clients] for e in eps]
+            per_env = [[RolloutBuffer() for _ in self.clients] for _ in eps]
+            env_infos = [[[] for _ in self.clients] for _ in eps]
+            env_raw = [[[] for _ in self.clients] for _ in eps]
+            for _ in range(self.k_steps):
+                actions = [{} for _ in eps]
+                pending = []
+                for c in self.clients:
+                    x = np.stack([c.obs_rms.normalize(o[c.name]) for o in obs])
+                    cobs = np.stack([np.stack([c.obs_rms.normalize(o[b]) for b in self.agents])
+                                     for o in obs]) if central else None
+                    a, logp, v = self._act(c, x, cobs, [g[c.index] for g in gens])
+                    for j in range(len(eps)):
+                        actions[j][c.name] = to_env_action(a[j], c.low, c.high)
+                        env_raw[j][c.index].append(np.asarray(obs[j][c.name]))
+                    pending.append((c, x, a, logp, v, cobs))
+                out = self.vec.step(actions)
+                for c, x, a, logp, v, cobs in pending:
+                    for j, (_, rew, term, _, info) in enumerate(out):
+                        per_env[j][c.index].add(obs=x[j], action=a[j], logprob=logp[j],
+                                                reward=rew[c.name], value=v[j],
+                                                terminated=term[c.name],
+                                                critic_obs=None if cobs is None else cobs[j])
+                        env_infos[j][c.index].append(info[c.name] | {"episode": eps[j]})
+                obs = [o for o, *_ in out]
+            for c in self.clients:                      # bootstrap at the K-step truncation
+                for j, o in enumerate(obs):
+                    x = torch.as_tensor(c.obs_rms.normalize(o[c.name]))[None]
+                    with torch.no_grad():
+                        if central:
+                            cobs = np.stack([c.obs_rms.normalize(o[b]) for b in self.agents])
+                            last = c.model.value(x, torch.as_tensor(cobs)[None])
+                        else:
+                            last = c.model.value(x)
+                    per_env[j][c.index].end_episode(float(last[0]))
+            for j in range(len(eps)):                   # episodes in order, whatever n_env
+                for c in self.clients:
+                    for k, vals in per_env[j][c.index].data.items():
+                        bufs[c.index].data[k].extend(vals)
+                    infos[c.index].extend(env_infos[j][c.index])
+                    raw[c.index].extend(env_raw[j][c.index])
+        return bufs, infos, [np.stack(x) for x in raw]
+
+    @staticmethod
+    def _act(c: Client, x: np.ndarray, cobs: np.ndarray | None,
+             gens: list[torch.Generator]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sample every copy's action for client ``c``, one forward pass per copy (a batched
+        pass would round differently from a single one: the number of copies must not change
+        a single bit of the result)."""
+        acts, logps, vals = [], [], []
+        with torch.no_grad():
+            for j, g in enumerate(gens):
+                xt = torch.as_tensor(x[j])[None]
+                h = c.model.encoder(xt)
+                dist = c.model.actor(h)
+                a = dist.mean + dist.stddev * torch.randn(c.act_dim, generator=g)
+                logps.append(float(dist.log_prob(a).sum(-1)[0]))
+                v = c.model.critic(h) if cobs is None else \
+                    c.model.value(xt, torch.as_tensor(cobs[j])[None])
+                vals.append(float(v[0]))
+                acts.append(a[0].numpy())
+        return np.stack(acts), np.array(logps), np.array(vals)
+
+    def _client_metrics(self, infos: list[dict]) -> dict:
+        m = detection_metrics([x["attack"]["active"] for x in infos],
+                              [x["detector"]["flag"] for x in infos],
+                              [x["attack"]["burst_id"] + 100 * x["episode"]
+                               if x["attack"]["active"] else -1 for x in infos],
+                              [x["attack"]["kind"] for x in infos])
+        stl = m["by_kind"].get("stealthy", {})
+        spr = m["by_kind"].get("sparse", {})
+        rewards = [x["reward_terms"] for x in infos]
+        step_r = [sum(t.values()) for t in rewards]
+        ep_r = float(np.sum(step_r)) / max(1, len(step_r) / self.k_steps)
+        nan = float("nan")
+        return {"episodic_reward": ep_r, "step_reward": float(np.mean(step_r)),
+                "step_recall": m["recall"], "burst_recall": m["burst_recall"],
+                "stealthy_step_recall": stl.get("recall", nan),
+                "stealthy_burst_recall": stl.get("burst_recall", nan),
+                "sparse_step_recall": spr.get("recall", nan),
+                "sparse_burst_recall": spr.get("burst_recall", nan),
+                "precision": m["precision"], "fpr": m["fpr"], "f1": m["f1"],
+                "eta_q": m["eta_q"], "tp": m["tp"], "fp": m["fp"], "fn": m["fn"],
+                "tn": m["tn"],
+                "delta_cost": float(np.mean([x["delta_cost"] for x in infos])),
+                "shed_mwh": float(np.sum([x["shed_mw"] for x in infos]) * self.dt_h),
+                "islanded_fraction": float(np.mean([x["islanded"] for x in infos])),
+                "islanding_events": int(sum(
+                    1 for a, b in zip([None] + infos[:-1], infos)
+                    if b["islanded"] and not (a is not None and a["episode"] == b["episode"]
+                                              and a["islanded"]))),
+                "mtd_effort": float(np.mean([x["mtd_effort"] for x in infos]))}
+
+    def run_round(self, r: int) -> dict:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        if cfg.mode == "fl":
+            for c in self.clients:
+                load_encoder_vector(c.model, self.global_vec)
+        bufs, infos, raw = self._collect(r)
+        t_env = time.perf_counter() - t0
+        per = {c.name: self._client_metrics(infos[c.index]) for c in self.clients}
+        # local PPO updates
+        label_flip = {b.client for b in self.byzantine.clients
+                      if b.attack == "label_flip" and b.active(r)}
+        batches = []
+        for c in self.clients:
+            if c.index in label_flip:
+                bufs[c.index].data["rewards"] = list(flip_rewards(bufs[c.index].data["rewards"]))
+            batches.append(bufs[c.index].batch(cfg.ppo))
+        ppo_stats = {}
+        if cfg.mode == "central":
+            g = torch.Generator().manual_seed(_seed(cfg.seed, STREAM_MINIBATCH, r, 99))
+            st = ppo_update([c.model for c in self.clients], self.joint_optimizer, batches,
+                            cfg.ppo, g)
+            ppo_stats = {c.name: st for c in self.clients}
+        else:
+            for c, b in zip(self.clients, batches):
+                g = torch.Generator().manual_seed(_seed(cfg.seed, STREAM_MINIBATCH, r, c.index))
+                ppo_stats[c.name] = ppo_update([c.model], c.optimizer, [b], cfg.ppo, g)
+        for c in self.clients:                      # statistics for the next round's inputs
+            c.obs_rms.update(raw[c.index])
+        t_learn = time.perf_counter() - t0 - t_env
+        # reports and uploads
+        for c in self.clients:
+            self.reward_history[c.index].append(per[c.name]["step_reward"])
+        agg_info: dict = {}
+        if cfg.mode == "fl":
+            agg_info = self._federate(r, per, [len(b) for b in bufs])
+        epsilon = self.accountant.epsilon(cfg.dp_delta) if self.accountant else None
+        self.rounds_done = r + 1
+        row = self._row(r, per, ppo_stats, agg_info, epsilon,
+                        {"wall_s": time.perf_counter() - t0, "env_s": t_env,
+                         "learn_s": t_learn,
+                         "env_steps_per_s": cfg.episodes * self.k_steps / max(t_env, 1e-9)})
+        if self.run is not None:
+            self.run.append_metrics(row)
+            self.run.save_checkpoint(self.rounds_done, self.state_dict())
+        if self.on_round is not None:
+            self.on_round(row)
+        return row
+
+    def _federate(self, r: int, per: dict, sizes: list[int]) -> dict:
+        cfg = self.cfg
+        rng = np.random.default_rng(_seed(cfg.seed, STREAM_SERVER, r))
+        updates, reports = [], []
+        for c in self.clients:
+            delta = encoder_vector(c.model) - self.global_vec
+            if cfg.dp_sigma > 0:
+                delta, _ = privatize(delta, cfg.dp_clip, cfg.dp_sigma, rng)
+            hist = self.reward_history[c.index][-cfg.reward_window:]
+            reports.append(ClientReport(reward=float(np.mean(hist)),
+                                        quality=float(per[c.name]["eta_q"]),
+                                        n_samples=float(sizes[c.index])))
+            updates.append(np.asarray(delta, np.float32))
+        updates = np.stack(updates)
+        updates, reports, byz = self.byzantine.apply(updates, reports, r, rng)
+        self.last_uploads = [serialize_upload(u, rep) for u, rep in zip(updates, reports)]
+        update, diag = self.aggregate(updates, reports)
+        self.global_vec = (self.global_vec.astype(np.float64) + update).astype(np.float32)
+        if self.accountant is not None:
+            self.accountant.step(cfg.dp_sigma, cfg.dp_clip)
+        weights = [float(w) for w in diag["weights"]]
+        excluded = [int(i) for i in diag.get("excluded", [])]
+        return {"rule": cfg.aggregator, "weights": weights, "excluded": excluded,
+                "rejected": _plain(diag.get("rejected", [])),
+                "byzantine": [int(b) for b in byz],
+                "update_norm": float(np.linalg.norm(update)),
+                "upload_norms": [float(np.linalg.norm(u)) for u in updates]}
+
+    def _row(self, r: int, per: dict, ppo_stats: dict, agg: dict, epsilon, timing: dict) -> dict:
+        keys = [k for k, v in next(iter(per.values())).items() if isinstance(v, float)]
+        mean = {k: float(np.nanmean([p[k] for p in per.values()])) for k in keys}
+        mean["mean_fpr"] = mean["fpr"]
+        clients = {}
+        for i, (name, p) in enumerate(per.items()):
+            clients[name] = dict(p)
+            clients[name]["ppo"] = ppo_stats.get(name, {})
+            if agg:
+                clients[name]["weight"] = agg["weights"][i]
+                clients[name]["excluded"] = i in agg["excluded"]
+        return {"round": r, "mean_reward": mean["episodic_reward"],
+                "mean_step_reward": mean["step_reward"], "mean": mean, "clients": clients,
+                "aggregation": agg, "epsilon": epsilon, **timing}
+
+    # ------------------------------------------------------------------ the run
+    def train(self, rounds: int | None = None) -> list[dict]:
+        rows = []
+        stop = self.cfg.rounds if rounds is None else min(self.cfg.rounds,
+                                                          self.rounds_done + rounds)
+        for r in range(self.rounds_done, stop):
+            rows.append(self.run_round(r))
+        if self.rounds_done >= self.cfg.rounds and self.run is not None:
+            self.run.save_final(self.final_state())
+        return rows
+
+    def close(self) -> None:
+        self.vec.close()
+
+    # ------------------------------------------------------------------ state
+    def deployed_models(self) -> list[ActorCritic]:
+        """The clients' models as they act after training: in ``fl`` with the server's final
+        encoder."""
+        if self.cfg.mode == "fl":
+            for c in self.clients:
+                load_encoder_vector(c.model, self.global_vec)
+        return [c.model for c in self.clients]
+
+    def state_dict(self) -> dict:
+        return {"rounds_done": self.rounds_done, "config": self.cfg.to_dict(),
+                "global": None if self.global_vec is None else self.global_vec.copy(),
+                "clients": [{"model": c.model.state_dict(),
+                             "optimizer": c.optimizer.state_dict()
+                             if self.joint_optimizer is None else None,
+                             "obs_rms": c.obs_rms.state_dict()} for c in self.clients],
+                "joint_optimizer": None if self.joint_optimizer is None
+                else self.joint_optimizer.state_dict(),
+                "accountant": None if self.accountant is None
+                else {"history": list(self.accountant._acc.history),
+                      "rounds": self.accountant.rounds},
+                "reward_history": [list(h) for h in self.reward_history]}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rounds_done = int(state["rounds_done"])
+        if state["global"] is not None:
+            self.global_vec = np.asarray(state["global"], np.float32).copy()
+        for c, s in zip(self.clients, state["clients"]):
+            c.model.load_state_dict(s["model"])
+            if s["optimizer"] is not None:
+                c.optimizer.load_state_dict(s["optimizer"])
+            c.obs_rms.load_state_dict(s["obs_rms"])
+        if state.get("joint_optimizer") is not None:
+            self.joint_optimizer.load_state_dict(state["joint_optimizer"])
+        if state.get("accountant") is not None and self.accountant is not None:
+            self.accountant._acc.history = [tuple(h) for h in state["accountant"]["history"]]
+            self.accountant.rounds = int(state["accountant"]["rounds"])
+        self.reward_history = [list(h) for h in state["reward_history"]]
+
+    def final_state(self) -> dict:
+        models = self.deployed_models()
+        return {"config": self.cfg.to_dict(), "agents": self.agents, "obs_dim": self.obs_dim,
+                "models": [m.state_dict() for m in models],
+                "obs_rms": [c.obs_rms.state_dict() for c in self.clients],
+                "bounds": {a: [lo.tolist(), hi.tolist()] for a, (lo, hi) in self.bounds.items()},
+                "calibration": self.calibration}

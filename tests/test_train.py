@@ -1,0 +1,263 @@
+"""Training the defender: one federation round checked against its definition (FedAvg of equal
+clients is the mean upload, DP applied and accounted, a Byzantine client excluded), structural
+privacy of the uploads, determinism (same seed, resume, environment copies), the command line
+and its bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from fedrl.cli import main
+from fedrl.privacy import cumulative_epsilon
+from fedrl.train.config import ConfigError, TrainConfig
+from fedrl.train.loop import Trainer
+from fedrl.train.runfolder import RunFolder
+
+TIMING = ("wall_s", "env_s", "learn_s", "env_steps_per_s")
+
+
+def _trainer(calibration30, **kw) -> Trainer:
+    run = kw.pop("run", None)
+    cfg = TrainConfig(rounds=kw.pop("rounds", 2), episodes=kw.pop("episodes", 1), **kw)
+    return Trainer(cfg, run, calibration=calibration30)
+
+
+def _strip(row: dict) -> dict:
+    return {k: v for k, v in row.items() if k not in TIMING}
+
+
+def _uploads(tr: Trainer) -> np.ndarray:
+    d = (len(tr.last_uploads[0]) - 24) // 4
+    return np.stack([np.frombuffer(u[:4 * d], np.float32) for u in tr.last_uploads])
+
+
+def test_a_fedavg_round_of_equal_clients_applies_the_mean_upload(calibration30):
+    tr = _trainer(calibration30, aggregator="fedavg")
+    before = tr.global_vec.astype(np.float64).copy()
+    row = tr.run_round(0)
+    ups = _uploads(tr)
+    assert row["aggregation"]["weights"] == pytest.approx([0.25] * 4)   # equal n_i
+    assert tr.global_vec == pytest.approx((before + ups.astype(np.float64).mean(axis=0))
+                                          .astype(np.float32), abs=1e-7)
+    assert np.all(np.linalg.norm(ups, axis=1) > 0)      # every client moved its encoder
+    tr.close()
+
+
+def test_uploads_are_structurally_private(calibration30):
+    """Heterogeneous MGs (action sizes 11, 13, 11, 11): every upload has the same byte length
+    and holds only the encoder's parameters and the three scalars."""
+    tr = _trainer(calibration30)
+    tr.run_round(0)
+    sizes = {c.name: c.act_dim for c in tr.clients}
+    assert len(set(sizes.values())) > 1
+    n_enc = sum(p.numel() for p in tr.clients[0].model.encoder.parameters())
+    assert {len(u) for u in tr.last_uploads} == {4 * n_enc + 3 * 8}
+    tail = [np.frombuffer(u[4 * n_enc:], np.float64) for u in tr.last_uploads]
+    for t in tail:
+        assert t[2] == 48.0 and 0.0 <= t[1] <= 1.0          # n_i, eta_q
+    tr.close()
+
+
+def test_dp_noise_is_applied_and_accounted(calibration30):
+    tr = _trainer(calibration30, dp_sigma=0.05, dp_clip=0.01, aggregator="fedavg")
+    rows = [tr.run_round(r) for r in range(2)]
+    ups = _uploads(tr)
+    d = ups.shape[1]
+    # clipped to 0.01, then N(0, 0.05^2 I): the norm is ~ 0.05 sqrt(d), far above the clip
+    assert np.linalg.norm(ups, axis=1) == pytest.approx(0.05 * np.sqrt(d), rel=0.05)
+    assert rows[-1]["epsilon"] == pytest.approx(cumulative_epsilon(0.05, 0.01, 2, 1e-5)[0])
+    tr.close()
+
+
+@pytest.mark.parametrize("rule", ["reward_weighted", "krum", "median"])
+def test_a_byzantine_client_is_kept_out_by_the_robust_rules(calibration30, rule):
+    tr = _trainer(calibration30, aggregator=rule, byzantine=1, byz_attack="scaled")
+    before = tr.global_vec.astype(np.float64).copy()
+    row = tr.run_round(0)
+    ups = _uploads(tr).astype(np.float64)
+    agg = row["aggregation"]
+    assert agg["byzantine"] == [3]
+    honest = ups[:3].mean(axis=0)
+    moved = tr.global_vec.astype(np.float64) - before
+    # the scaled attacker's upload is -10 x its own: FedAvg would be pulled far off
+    fedavg = ups.mean(axis=0)
+    assert np.linalg.norm(moved - honest) < 0.5 * np.linalg.norm(fedavg - honest)
+    if rule != "median":
+        assert agg["weights"][3] == 0.0
+    tr.close()
+
+
+def test_the_same_seed_gives_the_same_rounds_and_a_new_seed_others(calibration30):
+    a = _trainer(calibration30)
+    b = _trainer(calibration30)
+    c = _trainer(calibration30, seed=1, env={})
+    ra, rb = [_strip(a.run_round(r)) for r in range(2)], [_strip(b.run_round(r))
+                                                            for r in range(2)]
+    assert ra == rb
+    assert _strip(c.run_round(0))["mean_reward"] != ra[0]["mean_reward"]
+    for t in (a, b, c):
+        t.close()
+
+
+def test_modes_local_and_central_and_the_central_critic_run(calibration30):
+    for kw in ({"mode": "local"}, {"mode": "central"}, {"critic": "central"}):
+        tr = _trainer(calibration30, **kw)
+        row = tr.run_round(0)
+        assert np.isfinite(row["mean_reward"])
+        if kw.get("mode") == "central":
+            enc = {id(c.model.encoder) for c in tr.clients}
+            assert len(enc) == 1                              # one encoder for all
+        if kw.get("mode") == "local":
+            assert row["aggregation"] == {} and tr.global_vec is None
+        tr.close()
+
+
+def test_resuming_from_a_checkpoint_continues_exactly(calibration30, tmp_path):
+    full = _trainer(calibration30, rounds=4, run=RunFolder(tmp_path / "full"))
+    full.train()
+    part = _trainer(calibration30, rounds=4, run=RunFolder(tmp_path / "part"))
+    part.train(rounds=2)
+    part.close()
+    again = _trainer(calibration30, rounds=4, run=RunFolder(tmp_path / "part"))
+    done, state = again.run.latest_checkpoint()
+    assert done == 2
+    again.load_state_dict(state)
+    again.train()
+    want = [_strip(r) for r in full.run.read_metrics()]
+    got = [_strip(r) for r in again.run.read_metrics()]
+    assert got == want and len(got) == 4
+    assert (tmp_path / "part" / "final" / "model.pt").exists()
+    full.close()
+    again.close()
+
+
+def test_more_environment_copies_change_the_speed_not_the_result(calibration30):
+    one = _trainer(calibration30, episodes=2)
+    two = _trainer(calibration30, episodes=2, envs=2)
+    assert _strip(one.run_round(0)) == _strip(two.run_round(0))
+    one.close()
+    two.close()
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ConfigError, match="rounds"):
+        TrainConfig(rounds=0)
+    with pytest.raises(ConfigError, match="dp-sigma"):
+        TrainConfig(dp_sigma=-1.0)
+    with pytest.raises(ConfigError, match="aggregator"):
+        TrainConfig(aggregator="mean")
+    with pytest.raises(ConfigError, match="mode fl"):
+        TrainConfig(mode="local", byzantine=1)
+    with pytest.raises(ConfigError, match="environment options"):
+        TrainConfig(env={"nope": 1})
+    cfg = TrainConfig(rounds=7)
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    assert TrainConfig(envs=2).key() == TrainConfig().key() != cfg.key()
+
+
+# ---------------------------------------------------------------------------- the CLI
+def run(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["train", "--rounds", "0"], "rounds must be >= 1"),
+    (["train", "--dp-sigma", "-0.1"], "dp-sigma"),
+    (["train", "--episodes", "3", "--envs", "2"], "multiple of envs"),
+    (["train", "--byzantine", "5"], "byzantine"),
+    (["evaluate", "/no/such/run"], "not a run folder"),
+])
+def test_bad_training_input_is_one_line_and_exit_2(capsys, tmp_path, argv, words):
+    if argv[0] == "train":
+        argv = argv + ["--out", str(tmp_path / "r"), "--quiet"]
+    code, _, err = run(capsys, *argv)
+    assert code == 2 and words in err and len(err.strip().splitlines()) == 1
+
+
+def _write_run(tmp_path, calibration30, name="r", rounds=2):
+    folder = RunFolder(tmp_path / name)
+    folder.check_fresh()
+    cfg = TrainConfig(rounds=rounds, episodes=1)
+    (folder.root / "calibration.json").write_text(json.dumps(calibration30))
+    folder.write_config(cfg.to_dict())
+    return folder, cfg
+
+
+def test_resume_refuses_another_configuration_and_a_corrupt_checkpoint(capsys, tmp_path,
+                                                                        calibration30):
+    folder, _ = _write_run(tmp_path, calibration30)
+    before = folder.config_path.read_text()
+    code, _, err = run(capsys, "train", "--resume", str(folder.root), "--aggregator", "krum",
+                       "--quiet")
+    assert code == 2 and "another configuration" in err and "krum" in err
+    folder.checkpoints.mkdir()
+    (folder.checkpoints / "round_0001.pt").write_bytes(b"not a checkpoint")
+    code, _, err = run(capsys, "train", "--resume", str(folder.root), "--quiet")
+    assert code == 2 and "corrupt" in err
+    assert folder.config_path.read_text() == before                  # nothing overwritten
+    code, _, err = run(capsys, "train", "--out", str(folder.root), "--quiet")
+    assert code == 2 and "already holds a run" in err
+
+
+def test_train_and_evaluate_end_to_end(capsys, tmp_path):
+    cfg_file = tmp_path / "small.toml"
+    cfg_file.write_text('rounds = 2\nepisodes = 1\n[env]\nwarmup_steps = 30\n')
+    out = tmp_path / "run"
+    code, text, err = run(capsys, "train", "--config", str(cfg_file), "--out", str(out),
+                          "--eval-episodes", "1", "--quiet")
+    assert code == 0, err
+    for f in ("config.json", "calibration.json", "metrics.jsonl", "metrics.csv", "curves.png",
+              "final/model.pt", "evaluation.json"):
+        assert (out / f).exists(), f
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [0, 1] and all("mean_reward" in r for r in rows)
+    assert len(list((out / "checkpoints").glob("round_*.pt"))) == 2
+    code, text, _ = run(capsys, "evaluate", str(out), "--episodes", "1", "--json")
+    d = json.loads(text)
+    for p in ("trained", "zero", "random", "max_mtd", "eta_rule"):
+        for key in ("mean_reward", "step_recall", "stealthy_burst_recall",
+                    "sparse_burst_recall", "precision", "mean_fpr", "eta_q", "delta_cost_pct",
+                    "shed_mwh", "islanding", "per_mg"):
+            assert key in d["policies"][p], (p, key)
+    assert set(d["policies"]["trained"]["per_mg"]) == {"mg_1", "mg_2", "mg_3", "mg_4"}
+
+
+def test_a_killed_run_resumes_and_matches_an_uninterrupted_one(tmp_path):
+    """SIGKILL after round 2 of 4; the resumed rounds 3-4 equal an uninterrupted run's."""
+    cfg_file = tmp_path / "c.toml"
+    cfg_file.write_text('rounds = 4\nepisodes = 1\n[env]\nwarmup_steps = 30\n')
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "FLWR_TELEMETRY_ENABLED": "0"}
+    cmd = [sys.executable, "-m", "fedrl.cli", "train", "--config", str(cfg_file),
+           "--eval-episodes", "0", "--quiet"]
+    full = tmp_path / "full"
+    subprocess.run(cmd + ["--out", str(full)], env=env, check=True, timeout=600)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(cmd + ["--out", str(killed)], env=env)
+    metrics = killed / "metrics.jsonl"
+    t0 = time.time()
+    while time.time() - t0 < 300:
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 2 and \
+                (killed / "checkpoints" / "round_0002.pt").exists():
+            break
+        if proc.poll() is not None:
+            pytest.fail("the run ended before it could be killed")
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = len(metrics.read_text().splitlines())
+    assert 2 <= done < 4
+    subprocess.run([sys.executable, "-m", "fedrl.cli", "train", "--resume", str(killed),
+                    "--eval-episodes", "0", "--quiet"], env=env, check=True, timeout=600)
+    a = [_strip(json.loads(x)) for x in (full / "metrics.jsonl").read_text().splitlines()]
+    b = [_strip(json.loads(x)) for x in metrics.read_text().splitlines()]
+    assert a == b
