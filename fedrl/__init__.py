@@ -1,6 +1,6 @@
 """fedrl: the top layer of the toolkit — the PettingZoo cluster environment (:mod:`fedrl.env`),
-the federation library (:mod:`fedrl.aggregation`, :mod:`fedrl.byzantine`,
-:mod:`fedrl.privacy`), the studies and the ``brfed`` command line (:mod:`fedrl.cli`).
+the federation library (:mod:`fedrl.federation`), the learner (:mod:`fedrl.agent`), training
+(:mod:`fedrl.train`), the studies and the ``brfed`` command line (:mod:`fedrl.cli`).
 
 ``from fedrl import make_env`` works without importing the environment's dependencies on
 ``import fedrl`` (they load on first use).

@@ -92,6 +92,11 @@ def test_accountant_reproduces_a_published_value():
     acc.step(sigma, 1.0, rounds=steps, sample_rate=q)
     ours = acc.epsilon(1e-5)
     assert 0.75 * eps < ours < eps and acc.rounds == steps          # 2.52 against 2.92
+    # the same number as Opacus' own RDPAccountant fed the same history
+    from opacus.accountants import RDPAccountant
+    ref = RDPAccountant()
+    ref.history = [(sigma, q, steps)]
+    assert ours == pytest.approx(ref.get_epsilon(1e-5), rel=1e-12)
     # half the noise spends far more
     loud = PrivacyAccountant()
     loud.step(sigma / 2, 1.0, rounds=steps, sample_rate=q)

@@ -58,14 +58,16 @@ class ActorHead(nn.Module):
     """
 
     def __init__(self, embed: int, act_dim: int, hidden: int = 64,
-                 log_std_init: float = -0.5, mean_init: np.ndarray | None = None):
+                 log_std_init: float | np.ndarray = -0.5,
+                 mean_init: np.ndarray | None = None):
         super().__init__()
         out = layer(hidden, act_dim, 0.01)
         if mean_init is not None:
             with torch.no_grad():
                 out.bias.copy_(torch.as_tensor(np.asarray(mean_init, np.float32)))
         self.net = nn.Sequential(layer(embed, hidden), nn.Tanh(), out)
-        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std_init)))
+        init = np.broadcast_to(np.asarray(log_std_init, np.float32), (act_dim,)).copy()
+        self.log_std = nn.Parameter(torch.as_tensor(init))
 
     def forward(self, h: torch.Tensor) -> Normal:
         mu = self.net(h)
@@ -92,8 +94,9 @@ class ActorCritic(nn.Module):
     """
 
     def __init__(self, obs_dim: int, act_dim: int, *, hidden: tuple[int, ...] = (128,),
-                 embed: int = 128, head_hidden: int = 64, log_std_init: float = -0.5,
-                 critic_inputs: int = 1, mean_init: np.ndarray | None = None):
+                 embed: int = 128, head_hidden: int = 64,
+                 log_std_init: float | np.ndarray = -0.5, critic_inputs: int = 1,
+                 mean_init: np.ndarray | None = None):
         super().__init__()
         self.encoder = Encoder(obs_dim, hidden, embed)
         self.actor = ActorHead(embed, act_dim, head_hidden, log_std_init, mean_init)

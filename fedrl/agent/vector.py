@@ -20,7 +20,15 @@ import traceback
 from collections.abc import Sequence
 
 
-def _worker(conn, env_kwargs: dict) -> None:
+def _slim(out, keys):
+    """A step's 5-tuple with every agent's infos cut down to ``keys`` (less to pickle)."""
+    if keys is None:
+        return out
+    obs, rew, term, trunc, infos = out
+    return obs, rew, term, trunc, {a: {k: i[k] for k in keys if k in i} for a, i in infos.items()}
+
+
+def _worker(conn, env_kwargs: dict, info_keys) -> None:
     try:
         from threadpoolctl import threadpool_limits
         threadpool_limits(1)
@@ -43,7 +51,7 @@ def _worker(conn, env_kwargs: dict) -> None:
             if cmd == "reset":
                 out = env.reset(seed=data)
             elif cmd == "step":
-                out = env.step(data)
+                out = _slim(env.step(data), info_keys)
             elif cmd == "call":
                 name, args = data
                 out = getattr(env, name)(*args)
@@ -64,12 +72,15 @@ class WorkerError(RuntimeError):
 
 class VectorCluster:
     """``n`` cluster environments built from ``env_kwargs`` (``make_env``'s arguments; pass the
-    calibration state so that no worker calibrates on its own)."""
+    calibration state so that no worker calibrates on its own). ``info_keys`` keeps only those
+    entries of every agent's infos (the rest of a step's infos is not sent back)."""
 
-    def __init__(self, env_kwargs: dict, n: int = 1) -> None:
+    def __init__(self, env_kwargs: dict, n: int = 1,
+                 info_keys: tuple[str, ...] | None = None) -> None:
         if n < 1:
             raise ValueError(f"the number of environment copies must be >= 1, got {n}")
         self.n = n
+        self.info_keys = info_keys
         self.env_kwargs = dict(env_kwargs)
         self._local = None
         self._conns = []
@@ -81,7 +92,8 @@ class VectorCluster:
         ctx = mp.get_context("spawn")
         for _ in range(n):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, self.env_kwargs), daemon=True)
+            proc = ctx.Process(target=_worker, args=(child, self.env_kwargs, info_keys),
+                               daemon=True)
             proc.start()
             child.close()
             self._conns.append(parent)
@@ -119,7 +131,7 @@ class VectorCluster:
         if len(actions) != self.n:
             raise ValueError(f"{self.n} action dicts needed, got {len(actions)}")
         if self._local is not None:
-            return [self._local.step(actions[0])]
+            return [_slim(self._local.step(actions[0]), self.info_keys)]
         return self._broadcast("step", list(actions))
 
     def call(self, name: str, *args) -> list:

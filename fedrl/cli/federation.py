@@ -11,7 +11,7 @@ from fedrl.cli.common import EXIT_OK, InputError, emit, json_safe
 
 # ---------------------------------------------------------------------------- privacy
 def cmd_privacy(args: argparse.Namespace) -> int:
-    from fedrl.privacy import cumulative_epsilon
+    from fedrl.federation.privacy import cumulative_epsilon
 
     if args.sigma <= 0 or args.clip <= 0:
         raise InputError("--sigma and --clip must be positive")

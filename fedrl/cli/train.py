@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -28,13 +29,24 @@ def _config(args: argparse.Namespace):
 
     given = {k: getattr(args, k) for k in RUN_OPTIONS + SPEED_OPTIONS
              if getattr(args, k) is not None}
+    if given.get("byz_attack") == "sign":
+        given["byz_attack"] = "sign_flip"
     try:
         base = TrainConfig.load(args.config).to_dict() if args.config else {}
-        return TrainConfig.from_dict({**base, **given}), given
+        cfg = TrainConfig.from_dict({**base, **given})
     except ConfigError as exc:
         raise InputError(str(exc)) from None
     except (OSError, ValueError) as exc:
         raise InputError(f"--config {args.config}: {exc}") from None
+    if "envs" not in given and not args.config:
+        cfg.envs = auto_envs(cfg.episodes)
+    return cfg, given
+
+
+def auto_envs(episodes: int) -> int:
+    """Worker processes when none are asked for: 2 on a machine of 2 cores or more when they
+    split the round's episodes evenly (measured 1.25x the steps per second of 1), else 1."""
+    return 2 if (os.cpu_count() or 1) >= 2 and episodes % 2 == 0 else 1
 
 
 def _resume(args: argparse.Namespace, given: dict):
@@ -178,7 +190,7 @@ def _evaluate(run, episodes: int, seed: int | None, quiet: bool) -> dict:
         final = run.load_final()
     except RunFolderError as exc:
         raise InputError(str(exc)) from None
-    with tqdm(total=1 + len(BASELINES), desc="evaluating", unit="policy", file=sys.stderr,
+    with tqdm(total=2 + len(BASELINES), desc="evaluating", unit="policy", file=sys.stderr,
               disable=quiet, leave=False) as bar:
         return evaluate(final, episodes=episodes, seed=EVAL_SEED if seed is None else seed,
                         progress=lambda name: bar.update(1))
@@ -232,7 +244,8 @@ def add_parsers(sub) -> None:
                     "every round, final/model.pt, curves.png) and ends with the evaluation of "
                     "the trained policy against the baselines on held-out episodes.",
         epilog="The defaults are the paper's: ieee30, 100 rounds, reward-weighted aggregation, "
-               "4 episodes of 48 steps per round (about 3 minutes on 2 cores). Example: "
+               "6 episodes of 48 steps per round (about 4 minutes on 2 cores, 2 worker "
+               "processes). Example: "
                "brfed train --rounds 20 --out runs/try. Ctrl-C stops after writing nothing "
                "more than the last finished round's checkpoint; --resume continues it. A run "
                "is a function of its configuration and seed: resumed, or with more --envs, "
@@ -245,7 +258,7 @@ def add_parsers(sub) -> None:
                          "every MG's data (an upper bound that gives up privacy)")
     tr.add_argument("--rounds", type=int, default=None, help="federation rounds R (100)")
     tr.add_argument("--episodes", type=int, default=None,
-                    help="episodes per round E_ep (4), each K = 48 steps")
+                    help="episodes per round E_ep (6), each K = 48 steps")
     tr.add_argument("--aggregator", default=None,
                     choices=("fedavg", "median", "trimmed_mean", "krum", "reward_weighted"),
                     help="the server's rule (reward_weighted)")
@@ -254,8 +267,9 @@ def add_parsers(sub) -> None:
     tr.add_argument("--byzantine", type=int, default=None,
                     help="Byzantine clients, the last MGs (0)")
     tr.add_argument("--byz-attack", default=None, dest="byz_attack",
-                    choices=("scaled", "gaussian", "sign_flip", "alie", "ipm", "score_lying",
-                             "label_flip"), help="their attack (scaled)")
+                    choices=("scaled", "gaussian", "sign", "sign_flip", "alie", "ipm",
+                             "score_lying", "label_flip"),
+                    help="their attack (scaled; sign is sign_flip)")
     tr.add_argument("--byz-start", type=int, default=None, dest="byz_start",
                     help="the first round they attack in (0)")
     tr.add_argument("--dp-sigma", type=float, default=None, dest="dp_sigma",
@@ -271,8 +285,9 @@ def add_parsers(sub) -> None:
                          "observation (not structurally private)")
     tr.add_argument("--seed", type=int, default=None, help="the run's seed (0)")
     tr.add_argument("--envs", type=int, default=None,
-                    help="environment copies stepped in parallel worker processes (1); "
-                         "--episodes must be a multiple")
+                    help="environment copies stepped in parallel worker processes (default: 2 "
+                         "when the machine has 2 cores or more and --episodes is even, else 1); "
+                         "--episodes must be a multiple. The numbers do not depend on it")
     tr.add_argument("--config", metavar="FILE",
                     help="a TOML or JSON file of training options (command-line options win)")
     tr.add_argument("--out", metavar="DIR",

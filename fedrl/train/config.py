@@ -3,8 +3,9 @@
 Paper (Algorithm 1, Experimental Setup): R = 100 rounds, K = 48 steps, minibatch 64, 10 PPO
 epochs, actor lr 3e-4, critic lr 1e-3, gamma 0.99, GAE lambda 0.95, clip 0.2, entropy 0.01,
 value 0.5, max grad norm 0.5, trim ratio beta = 0.25, sigma_DP = 0.01. Ours where it is silent
-(each measured or standard, see the README): ``episodes`` (E_ep) = 4 per round, an encoder of
-one hidden layer of 128 and a 128 embedding, heads of 64, initial log-std -0.5, Adam eps 1e-5,
+(each measured or standard, see the README): ``episodes`` (E_ep) = 6 per round, an encoder of
+one hidden layer of 128 and a 128 embedding, heads of 64, initial log-std -0.5 (1.0 for the
+D-FACTS set-points: moving target defence is exploration the critic must see), Adam eps 1e-5,
 orthogonal init, per-minibatch advantage normalisation, value clipping, a running observation
 normaliser private to each MG.
 """
@@ -34,7 +35,7 @@ class TrainConfig:
     preset: str = "ieee30"
     mode: str = "fl"
     rounds: int = 100
-    episodes: int = 4
+    episodes: int = 6
     aggregator: str = "reward_weighted"
     beta: float = 0.25                 # trim ratio of trimmed_mean and reward_weighted
     krum_f: int = 1
@@ -50,7 +51,8 @@ class TrainConfig:
     hidden: tuple[int, ...] = (128,)
     embed: int = 128
     head_hidden: int = 64
-    log_std_init: float = -0.5
+    log_std_init: float = -0.5        # every action's initial log-std (normalised units) ...
+    log_std_dfacts: float = 1.0       # ... but the D-FACTS set-points', which start wider
     torch_threads: int = 1
     reward_window: int = 1             # R_i: the client's mean step reward over this many rounds
     env: dict = field(default_factory=dict)    # make_env overrides

@@ -4,10 +4,11 @@ The trained policy acts deterministically (its mean action, clipped to the box a
 the physical bounds) through :class:`TrainedPolicy`, which implements the scripted policies'
 interface (:mod:`fedrl.env.policies`), so every policy runs the same episodes (same seeds, the
 run's environment and calibration) and is summarised by the same code. The JSON keys
-(:func:`evaluate`) are a documented contract: ``policies`` -> ``trained``, ``zero``, ``random``,
-``max_mtd``, ``eta_rule``, each with ``mean_reward``, ``step_recall``, ``stealthy_burst_recall``,
-``sparse_burst_recall``, ``precision``, ``mean_fpr``, ``eta_q``, ``delta_cost_pct``,
-``shed_mwh`` (per episode), ``islanding`` (``tab:island_real``) and ``per_mg``.
+(:func:`evaluate`) are a documented contract: ``policies`` -> ``trained`` (the mean action),
+``trained_moving`` (its D-FACTS set-points drawn from the policy, the rest at the mean),
+``zero``, ``random``, ``max_mtd``, ``eta_rule``, each with ``mean_reward``, ``step_recall``,
+``stealthy_burst_recall``, ``sparse_burst_recall``, ``precision``, ``mean_fpr``, ``eta_q``,
+``delta_cost_pct``, ``shed_mwh`` (per episode), ``islanding`` (``tab:island_real``) and ``per_mg``.
 """
 
 from __future__ import annotations
@@ -25,19 +26,31 @@ EVAL_SEED = 1_000_003          # held out: training episodes use seeds drawn fro
 
 
 class TrainedPolicy:
-    """The deployed defender: every MG's model and private normaliser, mean actions."""
+    """The deployed defender: every MG's model and private normaliser; its mean action, or
+    (``deterministic=False``) its D-FACTS set-points drawn from the policy (from ``seed``) and
+    the rest at the mean: moving-target defence is a randomised defence, and the spread the
+    policy learned over the D-FACTS set-points is what makes the target move (its mean alone
+    is a static perturbation of the network, or none)."""
 
     def __init__(self, models: list[ActorCritic], normalizers: list[RunningMeanStd],
-                 agents: list[str], bounds: dict) -> None:
+                 agents: list[str], bounds: dict, *, deterministic: bool = True,
+                 seed: int = 0, sampled: dict | None = None) -> None:
         self.models = models
         self.normalizers = normalizers
         self.agents = agents
         self.bounds = {a: (np.asarray(lo, float), np.asarray(hi, float))
                        for a, (lo, hi) in bounds.items()}
-        self.__name__ = "trained"
+        self.deterministic = deterministic
+        # which action entries are sampled when not deterministic (default: all)
+        self.sampled = sampled
+        self.generator = torch.Generator().manual_seed(seed)
+        self.__name__ = "trained" if deterministic else "trained_moving"
 
     @classmethod
-    def from_final(cls, state: dict) -> TrainedPolicy:
+    def from_final(cls, state: dict, *, deterministic: bool = True, seed: int = 0,
+                   sample: str = "dfacts") -> TrainedPolicy:
+        """``sample``: with ``deterministic=False``, ``dfacts`` draws the D-FACTS set-points
+        from the policy and takes the mean of the rest; ``all`` draws every entry."""
         cfg = TrainConfig.from_dict(state["config"])
         crit = len(state["agents"]) if cfg.critic == "central" else 1
         models, norms = [], []
@@ -51,7 +64,11 @@ class TrainedPolicy:
             rms.load_state_dict(ns)
             models.append(m)
             norms.append(rms)
-        return cls(models, norms, state["agents"], state["bounds"])
+        sampled = None
+        if sample == "dfacts":
+            sampled = {a: slice(*sl) for a, sl in zip(state["agents"], state["dfacts_slices"])}
+        return cls(models, norms, state["agents"], state["bounds"],
+                   deterministic=deterministic, seed=seed, sampled=sampled)
 
     def __call__(self, env, obs: dict, infos: dict) -> dict:
         out = {}
@@ -60,9 +77,17 @@ class TrainedPolicy:
                 if a not in env.agents:
                     continue
                 x = torch.as_tensor(rms.normalize(obs[a]))[None, :]
-                mean = m.actor(m.encoder(x)).mean[0].numpy()
+                dist = m.actor(m.encoder(x))
+                u = dist.mean[0].clone()
+                if not self.deterministic:
+                    noise = dist.stddev[0] * torch.randn(u.shape, generator=self.generator)
+                    if self.sampled is None:
+                        u = u + noise
+                    else:
+                        sl = self.sampled[a]
+                        u[sl] = u[sl] + noise[sl]
                 lo, hi = self.bounds[a]
-                out[a] = to_env_action(mean, lo, hi)
+                out[a] = to_env_action(u.numpy(), lo, hi)
         return out
 
 
@@ -91,7 +116,9 @@ def evaluate(final_state: dict, *, episodes: int = 10, seed: int = EVAL_SEED,
     cfg = TrainConfig.from_dict(final_state["config"])
     env = make_env(cfg.preset, seed=cfg.seed, calibration=final_state["calibration"],
                    **cfg.env)
-    policies = {"trained": TrainedPolicy.from_final(final_state)}
+    policies = {"trained": TrainedPolicy.from_final(final_state),
+                "trained_moving": TrainedPolicy.from_final(final_state, deterministic=False,
+                                                           seed=seed)}
     for b in baselines:
         policies[b] = make_policy(b, seed)
     out = {"episodes": episodes, "seed": seed, "preset": cfg.preset, "mode": cfg.mode,

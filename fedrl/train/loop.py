@@ -12,7 +12,7 @@ One round ``r``:
 4. each client reports its encoder update ``Delta Phi_i`` (flattened; clipped and noised per
    ``eq:dp_clip`` when DP is on), its windowed mean reward ``R_i``, its round's detection
    quality ``eta_q,i = F1 (1 - FPR)`` and its sample count ``n_i``; Byzantine clients corrupt
-   theirs (:mod:`fedrl.byzantine`; ``label_flip`` trains on negated rewards);
+   theirs (:mod:`fedrl.federation.byzantine`; ``label_flip`` trains on negated rewards);
 5. the server aggregates with ``make_aggregator(rule)``, ``Phi^{r+1} = Phi^r + update``,
    advances the DP accountant, and the round's metrics and checkpoint are written.
 
@@ -42,9 +42,9 @@ from fedrl.agent.networks import (
 from fedrl.agent.normalizer import RunningMeanStd
 from fedrl.agent.ppo import RolloutBuffer, make_optimizer, ppo_update
 from fedrl.agent.vector import VectorCluster
-from fedrl.aggregation import ClientReport, make_aggregator
-from fedrl.byzantine import ByzantineClient, ByzantineSchedule, flip_rewards
-from fedrl.privacy import PrivacyAccountant, privatize
+from fedrl.federation.aggregation import ClientReport, make_aggregator
+from fedrl.federation.byzantine import ByzantineClient, ByzantineSchedule, flip_rewards
+from fedrl.federation.privacy import PrivacyAccountant, privatize
 from fedrl.train.config import ConfigError, TrainConfig
 from fedrl.train.runfolder import RunFolder
 
@@ -56,6 +56,9 @@ def _seed(*parts: int) -> int:
 
 
 STREAM_EPISODE, STREAM_ACTION, STREAM_MINIBATCH, STREAM_SERVER, STREAM_INIT = range(5)
+# what the round's metrics read of every step's infos (the rest stays in the worker)
+INFO_KEYS = ("attack", "detector", "reward_terms", "delta_cost", "shed_mw", "islanded",
+             "mtd_effort")
 
 
 @dataclass
@@ -69,6 +72,7 @@ class Client:
     obs_rms: RunningMeanStd
     low: np.ndarray
     high: np.ndarray
+    ret_rms: RunningMeanStd | None = None       # discounted returns: the reward scale
 
     @property
     def act_dim(self) -> int:
@@ -114,7 +118,8 @@ class Trainer:
             probe.reset(seed=cfg.seed)
             calibration = probe.calibration_state()
         self.calibration = calibration
-        self.vec = VectorCluster({**self.env_kwargs, "calibration": calibration}, cfg.envs)
+        self.vec = VectorCluster({**self.env_kwargs, "calibration": calibration}, cfg.envs,
+                                 info_keys=INFO_KEYS)
         self._spaces()
         self.clients = self._make_clients()
         self.global_vec = encoder_vector(self.clients[0].model) if cfg.mode == "fl" else None
@@ -137,6 +142,7 @@ class Trainer:
         self.obs_dim = int(env.observation_space(self.agents[0]).shape[0])
         self.bounds = {a: (env.mgs[i].low.copy(), env.mgs[i].high.copy())
                        for i, a in enumerate(self.agents)}
+        self.dfacts_slices = [m.slices[0] for m in env.mgs]
         self.k_steps = env.config.k_steps
         self.dt_h = env.cluster.dt_h
 
@@ -152,8 +158,10 @@ class Trainer:
                 # the policy starts at the operator's status quo: no MTD, no BES or tie
                 # request, connected (alpha_iso = 0, the bottom of its range)
                 null = from_env_action(np.zeros(low.size), low, high)
+                log_std = np.full(low.size, cfg.log_std_init)
+                log_std[self.dfacts_slices[i]] = cfg.log_std_dfacts
                 m = ActorCritic(self.obs_dim, low.size, hidden=cfg.hidden, embed=cfg.embed,
-                                head_hidden=cfg.head_hidden, log_std_init=cfg.log_std_init,
+                                head_hidden=cfg.head_hidden, log_std_init=log_std,
                                 critic_inputs=crit, mean_init=null)
             if cfg.mode == "central":
                 if shared is None:
@@ -169,7 +177,8 @@ class Trainer:
         for i, (a, m) in enumerate(zip(self.agents, models)):
             low, high = self.bounds[a]
             opt = joint if joint is not None else make_optimizer([m], cfg.ppo)
-            clients.append(Client(a, i, m, opt, RunningMeanStd((self.obs_dim,)), low, high))
+            clients.append(Client(a, i, m, opt, RunningMeanStd((self.obs_dim,)), low, high,
+                                  RunningMeanStd(())))
         self.joint_optimizer = joint
         return clients
 
@@ -228,6 +237,17 @@ class Trainer:
                     infos[c.index].extend(env_infos[j][c.index])
                     raw[c.index].extend(env_raw[j][c.index])
         return bufs, infos, [np.stack(x) for x in raw]
+
+    def _discounted(self, rewards: np.ndarray, ends: list[bool]) -> np.ndarray:
+        """The running discounted return ``G_t = gamma G_{t-1} + r_t`` of every step, restarted
+        at each episode (what reward scaling normalises by)."""
+        out = np.empty(len(rewards))
+        g, start = 0.0, True
+        for t, r in enumerate(rewards):
+            g = r if start else self.cfg.ppo.gamma * g + r
+            out[t] = g
+            start = bool(ends[t])
+        return out
 
     @staticmethod
     def _act(c: Client, x: np.ndarray, cobs: np.ndarray | None,
@@ -293,9 +313,15 @@ class Trainer:
                       if b.attack == "label_flip" and b.active(r)}
         batches = []
         for c in self.clients:
+            rewards = np.asarray(bufs[c.index].data["rewards"], float)
             if c.index in label_flip:
-                bufs[c.index].data["rewards"] = list(flip_rewards(bufs[c.index].data["rewards"]))
+                rewards = flip_rewards(rewards)
+            # reward scaling: divided by the running std of the discounted return (of the
+            # rounds before this one: an order-free, resumable statistic), clipped to +-10
+            scale = float(np.sqrt(c.ret_rms.var + 1e-8)) if c.ret_rms.count > 1 else 1.0
+            bufs[c.index].data["rewards"] = list(np.clip(rewards / scale, -10.0, 10.0))
             batches.append(bufs[c.index].batch(cfg.ppo))
+            c.ret_rms.update(self._discounted(rewards, bufs[c.index].data["ends"]))
         ppo_stats = {}
         if cfg.mode == "central":
             g = torch.Generator().manual_seed(_seed(cfg.seed, STREAM_MINIBATCH, r, 99))
@@ -400,12 +426,12 @@ class Trainer:
                 "clients": [{"model": c.model.state_dict(),
                              "optimizer": c.optimizer.state_dict()
                              if self.joint_optimizer is None else None,
-                             "obs_rms": c.obs_rms.state_dict()} for c in self.clients],
+                             "obs_rms": c.obs_rms.state_dict(),
+                             "ret_rms": c.ret_rms.state_dict()} for c in self.clients],
                 "joint_optimizer": None if self.joint_optimizer is None
                 else self.joint_optimizer.state_dict(),
                 "accountant": None if self.accountant is None
-                else {"history": list(self.accountant._acc.history),
-                      "rounds": self.accountant.rounds},
+                else self.accountant.state_dict(),
                 "reward_history": [list(h) for h in self.reward_history]}
 
     def load_state_dict(self, state: dict) -> None:
@@ -417,16 +443,17 @@ class Trainer:
             if s["optimizer"] is not None:
                 c.optimizer.load_state_dict(s["optimizer"])
             c.obs_rms.load_state_dict(s["obs_rms"])
+            c.ret_rms.load_state_dict(s["ret_rms"])
         if state.get("joint_optimizer") is not None:
             self.joint_optimizer.load_state_dict(state["joint_optimizer"])
         if state.get("accountant") is not None and self.accountant is not None:
-            self.accountant._acc.history = [tuple(h) for h in state["accountant"]["history"]]
-            self.accountant.rounds = int(state["accountant"]["rounds"])
+            self.accountant.load_state_dict(state["accountant"])
         self.reward_history = [list(h) for h in state["reward_history"]]
 
     def final_state(self) -> dict:
         models = self.deployed_models()
         return {"config": self.cfg.to_dict(), "agents": self.agents, "obs_dim": self.obs_dim,
+                "dfacts_slices": [[s.start, s.stop] for s in self.dfacts_slices],
                 "models": [m.state_dict() for m in models],
                 "obs_rms": [c.obs_rms.state_dict() for c in self.clients],
                 "bounds": {a: [lo.tolist(), hi.tolist()] for a, (lo, hi) in self.bounds.items()},

@@ -3,8 +3,9 @@ updates (``fig:bzt``; the same study on real PPO updates needs the trainer).
 
 Honest updates are drawn around a common mean: ``u_i = mu + e_i`` with ``||mu|| ~ 1`` and
 ``||e_i|| ~ spread`` (default 0.3); the first ``byzantine`` clients replace theirs with each
-attack of :mod:`fedrl.byzantine` in turn. Honest clients — one cluster, one policy, similar
-returns — report a reward ``N(100, 2^2)`` and a detection quality ``N(0.7, 0.01^2)``;
+attack of :mod:`fedrl.federation.byzantine` in turn. Honest clients — one cluster, one
+policy, similar returns — report a reward ``N(100, 2^2)`` and a detection quality
+``N(0.7, 0.01^2)``;
 attackers report like honest clients except ``score_lying``, which claims the best reward and a
 quality of 1. Per attack and rule: the aggregation error
 ``||agg - mean(honest)||_2`` (mean over seeds), each attack's deviation
@@ -18,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fedrl.aggregation import ClientReport, make_aggregator
-from fedrl.byzantine import ATTACKS, ByzantineClient, ByzantineSchedule
+from fedrl.federation.aggregation import ClientReport, make_aggregator
+from fedrl.federation.byzantine import ATTACKS, ByzantineClient, ByzantineSchedule
 
 RULE_SETTINGS = {"fedavg": {}, "median": {}, "trimmed_mean": {"beta": 0.25}, "krum": {"f": 1},
                  "reward_weighted": {"beta": 0.25}}

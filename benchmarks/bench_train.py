@@ -1,0 +1,163 @@
+"""Does the defender learn? Paper-scale training (R = 100 rounds, 4 MGs, K = 48) with the
+defaults, at several seeds, each evaluated against the baselines on held-out episodes.
+
+    python benchmarks/bench_train.py --json benchmarks/results/bench_train.json
+           [--seeds 3] [--rounds 100] [--eval-episodes 10] [--speed-118 1]
+
+Written: per seed the evaluation of every policy (``trained``: the mean action;
+``trained_moving``: the D-FACTS set-points drawn from the learned policy, the rest at its
+mean; the scripted ``zero``, ``random``, ``max_mtd``, ``eta_rule``), their mean and std over
+the seeds, the learning curve (mean episodic reward per round, mean and std over seeds), the
+wall time of the run split into environment stepping and learning, and the checks the issue
+asks for:
+
+* ``learning_curve_rises``: the mean reward of the last 10 rounds above the first 10 by more
+  than 3 standard errors (per seed and pooled);
+* ``beats_baselines``: each trained variant against each baseline on mean reward and on
+  stealthy burst recall, and its mean FPR against 0.02;
+* ``speed``: seconds for the R rounds on ieee30 (target 300) and, with ``--speed-118``, on
+  ieee118 (target 900), beside the paper's figures (stealthy burst recall >= 0.95, sparse
+  burst recall ~0.96, mean FPR 0.014 on 30-bus).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from _common import machine, write  # noqa: E402
+
+PAPER = {"stealthy_burst_recall": 0.95, "sparse_burst_recall": 0.96, "mean_fpr": 0.0135}
+FIGS = ("mean_reward", "step_recall", "stealthy_burst_recall", "sparse_burst_recall",
+        "stealthy_step_recall", "sparse_step_recall", "precision", "mean_fpr", "eta_q",
+        "delta_cost_pct", "shed_mwh", "islanded_fraction", "mtd_effort")
+
+
+def one_run(preset: str, seed: int, rounds: int, eval_episodes: int) -> dict:
+    from fedrl.env import make_env
+    from fedrl.train.config import TrainConfig
+    from fedrl.train.evaluate import evaluate
+    from fedrl.train.loop import Trainer
+
+    t0 = time.perf_counter()
+    env = make_env(preset, seed=seed)
+    env.reset(seed=seed)
+    calib_s = time.perf_counter() - t0
+    cfg = TrainConfig(preset=preset, seed=seed, rounds=rounds)
+    tr = Trainer(cfg, None, calibration=env.calibration_state())
+    rows = []
+    t1 = time.perf_counter()
+    for r in range(rounds):
+        rows.append(tr.run_round(r))
+        if r % 10 == 9:
+            print(f"  {preset} seed {seed} round {r + 1}: reward {rows[-1]['mean_reward']:.2f}",
+                  flush=True)
+    train_s = time.perf_counter() - t1
+    final = tr.final_state()
+    tr.close()
+    t2 = time.perf_counter()
+    ev = evaluate(final, episodes=eval_episodes)
+    eval_s = time.perf_counter() - t2
+    curve = [r["mean_reward"] for r in rows]
+    first, last = np.array(curve[:10]), np.array(curve[-10:])
+    se = float(np.sqrt(first.var(ddof=1) / first.size + last.var(ddof=1) / last.size))
+    return {"seed": seed, "preset": preset, "config": cfg.to_dict(), "curve": curve,
+            "rise": {"first10": float(first.mean()), "last10": float(last.mean()),
+                     "stderr": se, "z": float((last.mean() - first.mean()) / max(se, 1e-12))},
+            "timing": {"calibration_s": calib_s, "train_s": train_s, "eval_s": eval_s,
+                       "env_s": float(sum(r["env_s"] for r in rows)),
+                       "learn_s": float(sum(r["learn_s"] for r in rows)),
+                       "round_s_median": float(np.median([r["wall_s"] for r in rows])),
+                       "env_steps_per_s_median": float(np.median([r["env_steps_per_s"]
+                                                                  for r in rows]))},
+            "evaluation": {p: {k: v[k] for k in FIGS} | {"per_mg": {
+                a: {k: m[k] for k in FIGS if k in m} for a, m in v["per_mg"].items()}}
+                for p, v in ev["policies"].items()}}
+
+
+def summarise(runs: list[dict]) -> dict:
+    pols = list(runs[0]["evaluation"])
+    out = {}
+    for p in pols:
+        out[p] = {k: {"mean": float(np.mean([r["evaluation"][p][k] for r in runs])),
+                      "std": float(np.std([r["evaluation"][p][k] for r in runs]))}
+                  for k in FIGS}
+    return out
+
+
+def checks(summary: dict, runs: list[dict]) -> dict:
+    curves = np.array([r["curve"] for r in runs])
+    first, last = curves[:, :10].ravel(), curves[:, -10:].ravel()
+    se = float(np.sqrt(first.var(ddof=1) / first.size + last.var(ddof=1) / last.size))
+    rise = {"per_seed_z": [r["rise"]["z"] for r in runs],
+            "pooled_first10": float(first.mean()), "pooled_last10": float(last.mean()),
+            "pooled_z": float((last.mean() - first.mean()) / max(se, 1e-12))}
+    rise["pass"] = rise["pooled_z"] > 3 and all(z > 3 for z in rise["per_seed_z"])
+    beats = {}
+    for t in ("trained", "trained_moving"):
+        beats[t] = {}
+        for b in ("zero", "random", "max_mtd", "eta_rule"):
+            beats[t][b] = {
+                "reward": summary[t]["mean_reward"]["mean"] > summary[b]["mean_reward"]["mean"],
+                "stealthy_burst_recall": summary[t]["stealthy_burst_recall"]["mean"]
+                > summary[b]["stealthy_burst_recall"]["mean"]}
+        beats[t]["mean_fpr_at_most_0.02"] = summary[t]["mean_fpr"]["mean"] <= 0.02
+    return {"learning_curve_rises": rise, "beats_baselines": beats}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", help="write the results to this file (curves beside it)")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=100)
+    ap.add_argument("--eval-episodes", type=int, default=10)
+    ap.add_argument("--speed-118", type=int, default=1,
+                    help="ieee118 runs (timing and evaluation; 0 skips)")
+    args = ap.parse_args()
+    runs = []
+    for seed in range(args.seeds):
+        print(f"ieee30 seed {seed} ...", flush=True)
+        runs.append(one_run("ieee30", seed, args.rounds, args.eval_episodes))
+    summary = summarise(runs)
+    curves = np.array([r["curve"] for r in runs])
+    out = {"benchmark": "train", "machine": machine(), "rounds": args.rounds,
+           "seeds": args.seeds, "paper": PAPER,
+           "ieee30": {"summary": summary, "checks": checks(summary, runs),
+                      "curve_mean": curves.mean(axis=0).tolist(),
+                      "curve_std": curves.std(axis=0).tolist(), "runs": runs,
+                      "train_s": [r["timing"]["train_s"] for r in runs]}}
+    speed = {"ieee30_train_s": [r["timing"]["train_s"] for r in runs], "target_ieee30_s": 300}
+    if args.speed_118:
+        big = [one_run("ieee118", s, args.rounds, args.eval_episodes)
+               for s in range(args.speed_118)]
+        out["ieee118"] = {"summary": summarise(big), "runs": big}
+        speed["ieee118_train_s"] = [r["timing"]["train_s"] for r in big]
+        speed["target_ieee118_s"] = 900
+    out["speed"] = speed
+    if args.json:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+        x = np.arange(curves.shape[1])
+        m, s = curves.mean(axis=0), curves.std(axis=0)
+        ax.plot(x, m, label="trained (mean over seeds)")
+        ax.fill_between(x, m - s, m + s, alpha=0.3)
+        for b in ("zero", "max_mtd", "eta_rule", "random"):
+            ax.axhline(summary[b]["mean_reward"]["mean"] * 48, ls="--", lw=0.8, label=b)
+        ax.set_xlabel("round")
+        ax.set_ylabel("mean episodic reward")
+        ax.legend(fontsize=8)
+        fig.savefig(Path(args.json).with_suffix(".png"), dpi=110)
+        out["plot"] = str(Path(args.json).with_suffix(".png"))
+    write(args.json, out)
+
+
+if __name__ == "__main__":
+    main()
