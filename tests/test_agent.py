@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from fedrl.agent.networks import (
+    ActionMap,
     ActorCritic,
     encoder_vector,
     from_env_action,
@@ -89,6 +90,30 @@ def test_actions_map_onto_the_bounds_and_the_policy_starts_at_the_null_action():
     with torch.no_grad():
         mu = m.actor(m.encoder(torch.randn(16, 4))).mean
     assert mu.numpy() == pytest.approx(np.tile(null, (16, 1)), abs=0.05)
+
+
+def test_the_amplitude_map_moves_devices_by_the_chosen_amount_in_drawn_directions():
+    # two D-FACTS devices (+-0.2), one BES (+-1), alpha_iso in [0, 1]
+    low, high = np.array([-0.2, -0.2, -1.0, 0.0]), np.array([0.2, 0.2, 1.0, 1.0])
+    amap = ActionMap(low, high, slice(0, 2))
+    rng = np.random.default_rng(0)
+    draws = np.array([amap.to_env(np.array([1.0, 0.0, 0.5, -1.0]), rng) for _ in range(4000)])
+    assert np.abs(draws[:, 0]) == pytest.approx(0.2) and np.abs(draws[:, 1]) == pytest.approx(0.1)
+    assert draws[:, 2] == pytest.approx(0.5) and draws[:, 3] == pytest.approx(0.0)
+    # directions: fair coins, independent between devices
+    up = draws[:, :2] > 0
+    assert abs(up.mean() - 0.5) < 0.03 and abs((up[:, 0] == up[:, 1]).mean() - 0.5) < 0.03
+    # the status quo: amplitude 0 (the bottom of the box), nothing else moving
+    null = amap.status_quo()
+    assert null == pytest.approx([-1.0, -1.0, 0.0, -1.0])
+    assert amap.to_env(null, rng) == pytest.approx(np.zeros(4))
+    with pytest.raises(ValueError, match="generator"):
+        amap.to_env(null)
+    with pytest.raises(ValueError, match="symmetric"):
+        ActionMap(np.array([-0.1, 0.0]), high[:2], slice(0, 2))
+    # without an amplitude slice it is the plain affine map
+    plain = ActionMap(low, high)
+    assert plain.to_env(np.array([1.0, 0.0, 0.5, -1.0])) == pytest.approx([0.2, 0.0, 0.5, 0.0])
 
 
 def test_the_normaliser_merges_batches_exactly():

@@ -12,7 +12,8 @@ box and maps it affinely onto the environment's physical bounds. The log-probabi
 the unclipped sample (clipping outside the distribution, as CleanRL and SB3 do): the policy
 gradient stays that of a plain Gaussian, its entropy has a closed form, and an action at a
 bound (D-FACTS at +-20 %, ``alpha_iso`` at 1) is reachable with a finite mean, which a tanh
-squash would only approach.
+squash would only approach. :class:`ActionMap` adds the one exception: D-FACTS set-points are
+chosen as an amplitude whose direction the actuator draws (see there why).
 
 Initialisation follows the well-tested PPO details: orthogonal weights, gain ``sqrt(2)`` in
 hidden layers, 0.01 for the policy mean and 1 for the value output, zero biases.
@@ -132,6 +133,53 @@ class ActorCritic(nn.Module):
         dist = self.actor(h)
         v = self.critic(h) if self.critic_inputs == 1 else self.value(obs, critic_obs)
         return dist.log_prob(action).sum(-1), dist.entropy().sum(-1), v
+
+
+class ActionMap:
+    """How one microgrid's normalised action reaches the environment.
+
+    Every entry is clipped to ``[-1, 1]`` and mapped affinely onto ``[low, high]``
+    (:func:`to_env_action`), except the D-FACTS set-points when ``amplitude`` names them: there
+    the policy chooses each device's *amplitude* ``(u + 1) / 2`` of its range and the actuator
+    draws the direction, ``+-1`` with equal odds, every step (``dx = s * amplitude * dx_max``).
+    Why: a moving-target defence must be unpredictable to be one (a set-point the attacker can
+    learn is a new static topology); the value of MTD to the operator is symmetric in its sign,
+    so a Gaussian mean over signed set-points sits at the saddle 0 and learns the magnitude only
+    through its spread; and the amplitude carries the cost (``w_mtd``). The draw is an
+    independent coin, not part of the learned distribution, so PPO's log-probabilities are those
+    of ``u``. ``max_mtd`` is this map at amplitude 1.
+    """
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, amplitude: slice | None = None):
+        self.low = np.asarray(low, float)
+        self.high = np.asarray(high, float)
+        self.amplitude = amplitude
+        if amplitude is not None and not np.allclose(self.low[amplitude], -self.high[amplitude]):
+            raise ValueError("amplitude entries need symmetric bounds (low = -high)")
+
+    @property
+    def size(self) -> int:
+        return self.low.size
+
+    def to_env(self, u: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The physical action of normalised ``u``; ``rng`` draws the D-FACTS directions
+        (required when ``amplitude`` is set)."""
+        out = to_env_action(u, self.low, self.high)
+        if self.amplitude is not None:
+            if rng is None:
+                raise ValueError("an amplitude action map needs a generator for the directions")
+            sl = self.amplitude
+            amp = 0.5 * (np.clip(np.asarray(u, float)[sl], -1.0, 1.0) + 1.0)
+            signs = np.where(rng.random(amp.size) < 0.5, -1.0, 1.0)
+            out[sl] = signs * amp * self.high[sl]
+        return out
+
+    def status_quo(self) -> np.ndarray:
+        """The normalised action of doing nothing: no MTD, no BES or tie request, connected."""
+        u = from_env_action(np.zeros(self.size), self.low, self.high)
+        if self.amplitude is not None:
+            u[self.amplitude] = -1.0
+        return u
 
 
 def to_env_action(a: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:

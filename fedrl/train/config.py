@@ -21,6 +21,7 @@ from fedrl.agent.ppo import PPOConfig
 
 MODES = ("fl", "local", "central")
 CRITICS = ("private", "central")
+MTD_ACTIONS = ("amplitude", "setpoint")
 RULES = ("fedavg", "median", "trimmed_mean", "krum", "reward_weighted")
 BYZ_ATTACKS = ("scaled", "gaussian", "sign_flip", "alie", "ipm", "score_lying", "label_flip")
 PRESETS = ("ieee30", "ieee118")
@@ -53,6 +54,8 @@ class TrainConfig:
     head_hidden: int = 64
     log_std_init: float = -0.5        # every action's initial log-std (normalised units) ...
     log_std_dfacts: float = 1.0       # ... but the D-FACTS set-points', which start wider
+    mtd_action: str = "amplitude"     # D-FACTS: amplitude, directions drawn (or "setpoint")
+    mtd_init: float = 0.0             # the D-FACTS amplitude the policy starts at (0: no MTD)
     torch_threads: int = 1
     reward_window: int = 1             # R_i: the client's mean step reward over this many rounds
     env: dict = field(default_factory=dict)    # make_env overrides
@@ -71,6 +74,9 @@ class TrainConfig:
         need(self.preset in PRESETS, f"preset must be one of {', '.join(PRESETS)}, got "
                                      f"{self.preset!r}")
         need(self.mode in MODES, f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        need(self.mtd_action in MTD_ACTIONS, f"mtd_action must be amplitude or setpoint, got "
+                                             f"{self.mtd_action!r}")
+        need(0.0 <= self.mtd_init <= 1.0, f"mtd_init must be in [0, 1], got {self.mtd_init}")
         need(self.critic in CRITICS, f"critic must be private or central, got {self.critic!r}")
         need(self.aggregator in RULES, f"aggregator must be one of {', '.join(RULES)}, got "
                                        f"{self.aggregator!r}")

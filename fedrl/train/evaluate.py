@@ -5,7 +5,7 @@ the physical bounds) through :class:`TrainedPolicy`, which implements the script
 interface (:mod:`fedrl.env.policies`), so every policy runs the same episodes (same seeds, the
 run's environment and calibration) and is summarised by the same code. The JSON keys
 (:func:`evaluate`) are a documented contract: ``policies`` -> ``trained`` (the mean action),
-``trained_moving`` (its D-FACTS set-points drawn from the policy, the rest at the mean),
+``trained_sampled`` (a draw from the policy PPO trained),
 ``zero``, ``random``, ``max_mtd``, ``eta_rule``, each with ``mean_reward``, ``step_recall``,
 ``stealthy_burst_recall``, ``sparse_burst_recall``, ``precision``, ``mean_fpr``, ``eta_q``,
 ``delta_cost_pct``, ``shed_mwh`` (per episode), ``islanding`` (``tab:island_real``) and ``per_mg``.
@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from fedrl.agent.networks import ActorCritic, to_env_action
+from fedrl.agent.networks import ActionMap, ActorCritic
 from fedrl.agent.normalizer import RunningMeanStd
 from fedrl.env.policies import make_policy, run_episodes, summarize
 from fedrl.train.config import TrainConfig
@@ -26,36 +26,33 @@ EVAL_SEED = 1_000_003          # held out: training episodes use seeds drawn fro
 
 
 class TrainedPolicy:
-    """The deployed defender: every MG's model and private normaliser; its mean action, or
-    (``deterministic=False``) its D-FACTS set-points drawn from the policy (from ``seed``) and
-    the rest at the mean: moving-target defence is a randomised defence, and the spread the
-    policy learned over the D-FACTS set-points is what makes the target move (its mean alone
-    is a static perturbation of the network, or none)."""
+    """The deployed defender: every MG's model, private normaliser and action map; its mean
+    action (``deterministic``) or a draw from the policy PPO trained (from ``seed``). With the
+    default amplitude map (:class:`fedrl.agent.networks.ActionMap`) the D-FACTS directions are
+    drawn by the actuator in both cases: the mean policy fixes how far each device moves, not
+    which way, so the target still moves."""
 
     def __init__(self, models: list[ActorCritic], normalizers: list[RunningMeanStd],
-                 agents: list[str], bounds: dict, *, deterministic: bool = True,
-                 seed: int = 0, sampled: dict | None = None) -> None:
+                 agents: list[str], action_maps: list[ActionMap], *,
+                 deterministic: bool = True, seed: int = 0) -> None:
         self.models = models
         self.normalizers = normalizers
         self.agents = agents
-        self.bounds = {a: (np.asarray(lo, float), np.asarray(hi, float))
-                       for a, (lo, hi) in bounds.items()}
+        self.action_maps = action_maps
         self.deterministic = deterministic
-        # which action entries are sampled when not deterministic (default: all)
-        self.sampled = sampled
         self.generator = torch.Generator().manual_seed(seed)
-        self.__name__ = "trained" if deterministic else "trained_moving"
+        self.coins = np.random.default_rng(seed)
+        self.__name__ = "trained" if deterministic else "trained_sampled"
 
     @classmethod
-    def from_final(cls, state: dict, *, deterministic: bool = True, seed: int = 0,
-                   sample: str = "dfacts") -> TrainedPolicy:
-        """``sample``: with ``deterministic=False``, ``dfacts`` draws the D-FACTS set-points
-        from the policy and takes the mean of the rest; ``all`` draws every entry."""
+    def from_final(cls, state: dict, *, deterministic: bool = True,
+                   seed: int = 0) -> TrainedPolicy:
         cfg = TrainConfig.from_dict(state["config"])
         crit = len(state["agents"]) if cfg.critic == "central" else 1
-        models, norms = [], []
-        for a, ms, ns in zip(state["agents"], state["models"], state["obs_rms"]):
-            lo, _ = state["bounds"][a]
+        models, norms, maps = [], [], []
+        for a, ms, ns, sl in zip(state["agents"], state["models"], state["obs_rms"],
+                                 state["dfacts_slices"]):
+            lo, hi = (np.asarray(v, float) for v in state["bounds"][a])
             m = ActorCritic(state["obs_dim"], len(lo), hidden=cfg.hidden, embed=cfg.embed,
                             head_hidden=cfg.head_hidden, critic_inputs=crit)
             m.load_state_dict(ms)
@@ -64,30 +61,24 @@ class TrainedPolicy:
             rms.load_state_dict(ns)
             models.append(m)
             norms.append(rms)
-        sampled = None
-        if sample == "dfacts":
-            sampled = {a: slice(*sl) for a, sl in zip(state["agents"], state["dfacts_slices"])}
-        return cls(models, norms, state["agents"], state["bounds"],
-                   deterministic=deterministic, seed=seed, sampled=sampled)
+            maps.append(ActionMap(lo, hi, slice(*sl) if cfg.mtd_action == "amplitude"
+                                  else None))
+        return cls(models, norms, state["agents"], maps, deterministic=deterministic,
+                   seed=seed)
 
     def __call__(self, env, obs: dict, infos: dict) -> dict:
         out = {}
         with torch.no_grad():
-            for a, m, rms in zip(self.agents, self.models, self.normalizers):
+            for a, m, rms, amap in zip(self.agents, self.models, self.normalizers,
+                                       self.action_maps):
                 if a not in env.agents:
                     continue
                 x = torch.as_tensor(rms.normalize(obs[a]))[None, :]
                 dist = m.actor(m.encoder(x))
-                u = dist.mean[0].clone()
+                u = dist.mean[0]
                 if not self.deterministic:
-                    noise = dist.stddev[0] * torch.randn(u.shape, generator=self.generator)
-                    if self.sampled is None:
-                        u = u + noise
-                    else:
-                        sl = self.sampled[a]
-                        u[sl] = u[sl] + noise[sl]
-                lo, hi = self.bounds[a]
-                out[a] = to_env_action(u.numpy(), lo, hi)
+                    u = u + dist.stddev[0] * torch.randn(u.shape, generator=self.generator)
+                out[a] = amap.to_env(u.numpy(), self.coins)
         return out
 
 
@@ -116,9 +107,9 @@ def evaluate(final_state: dict, *, episodes: int = 10, seed: int = EVAL_SEED,
     cfg = TrainConfig.from_dict(final_state["config"])
     env = make_env(cfg.preset, seed=cfg.seed, calibration=final_state["calibration"],
                    **cfg.env)
-    policies = {"trained": TrainedPolicy.from_final(final_state),
-                "trained_moving": TrainedPolicy.from_final(final_state, deterministic=False,
-                                                           seed=seed)}
+    policies = {"trained": TrainedPolicy.from_final(final_state, seed=seed),
+                "trained_sampled": TrainedPolicy.from_final(final_state, deterministic=False,
+                                                            seed=seed)}
     for b in baselines:
         policies[b] = make_policy(b, seed)
     out = {"episodes": episodes, "seed": seed, "preset": cfg.preset, "mode": cfg.mode,

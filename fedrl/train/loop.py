@@ -33,11 +33,10 @@ import torch
 
 from detection import detection_metrics
 from fedrl.agent.networks import (
+    ActionMap,
     ActorCritic,
     encoder_vector,
-    from_env_action,
     load_encoder_vector,
-    to_env_action,
 )
 from fedrl.agent.normalizer import RunningMeanStd
 from fedrl.agent.ppo import RolloutBuffer, make_optimizer, ppo_update
@@ -55,7 +54,7 @@ def _seed(*parts: int) -> int:
                >> np.uint64(1))
 
 
-STREAM_EPISODE, STREAM_ACTION, STREAM_MINIBATCH, STREAM_SERVER, STREAM_INIT = range(5)
+STREAM_EPISODE, STREAM_ACTION, STREAM_MINIBATCH, STREAM_SERVER, STREAM_INIT, STREAM_MTD = range(6)
 # what the round's metrics read of every step's infos (the rest stays in the worker)
 INFO_KEYS = ("attack", "detector", "reward_terms", "delta_cost", "shed_mw", "islanded",
              "mtd_effort")
@@ -70,13 +69,12 @@ class Client:
     model: ActorCritic
     optimizer: torch.optim.Optimizer | None
     obs_rms: RunningMeanStd
-    low: np.ndarray
-    high: np.ndarray
+    action_map: ActionMap
     ret_rms: RunningMeanStd | None = None       # discounted returns: the reward scale
 
     @property
     def act_dim(self) -> int:
-        return self.low.size
+        return self.action_map.size
 
 
 def _plain(obj):
@@ -146,6 +144,11 @@ class Trainer:
         self.k_steps = env.config.k_steps
         self.dt_h = env.cluster.dt_h
 
+    def _action_map(self, i: int) -> ActionMap:
+        low, high = self.bounds[self.agents[i]]
+        amp = self.dfacts_slices[i] if self.cfg.mtd_action == "amplitude" else None
+        return ActionMap(low, high, amp)
+
     def _make_clients(self) -> list[Client]:
         cfg = self.cfg
         crit = len(self.agents) if cfg.critic == "central" else 1
@@ -153,11 +156,14 @@ class Trainer:
         shared = None
         for i, a in enumerate(self.agents):
             low, high = self.bounds[a]
+            amap = self._action_map(i)
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(_seed(cfg.seed, STREAM_INIT, i))
                 # the policy starts at the operator's status quo: no MTD, no BES or tie
                 # request, connected (alpha_iso = 0, the bottom of its range)
-                null = from_env_action(np.zeros(low.size), low, high)
+                null = amap.status_quo()
+                if cfg.mtd_action == "amplitude":
+                    null[self.dfacts_slices[i]] = 2.0 * cfg.mtd_init - 1.0
                 log_std = np.full(low.size, cfg.log_std_init)
                 log_std[self.dfacts_slices[i]] = cfg.log_std_dfacts
                 m = ActorCritic(self.obs_dim, low.size, hidden=cfg.hidden, embed=cfg.embed,
@@ -175,10 +181,9 @@ class Trainer:
         clients = []
         joint = make_optimizer(models, cfg.ppo) if cfg.mode == "central" else None
         for i, (a, m) in enumerate(zip(self.agents, models)):
-            low, high = self.bounds[a]
             opt = joint if joint is not None else make_optimizer([m], cfg.ppo)
-            clients.append(Client(a, i, m, opt, RunningMeanStd((self.obs_dim,)), low, high,
-                                  RunningMeanStd(())))
+            clients.append(Client(a, i, m, opt, RunningMeanStd((self.obs_dim,)),
+                                  self._action_map(i), RunningMeanStd(())))
         self.joint_optimizer = joint
         return clients
 
@@ -196,6 +201,8 @@ class Trainer:
             obs = [o for o, _ in self.vec.reset(seeds)]
             gens = [[torch.Generator().manual_seed(_seed(cfg.seed, STREAM_ACTION, r, e, c.index))
                      for c in self.clients] for e in eps]
+            coins = [[np.random.default_rng(_seed(cfg.seed, STREAM_MTD, r, e, c.index))
+                      for c in self.clients] for e in eps]
             per_env = [[RolloutBuffer() for _ in self.clients] for _ in eps]
             env_infos = [[[] for _ in self.clients] for _ in eps]
             env_raw = [[[] for _ in self.clients] for _ in eps]
@@ -208,7 +215,7 @@ class Trainer:
                                      for o in obs]) if central else None
                     a, logp, v = self._act(c, x, cobs, [g[c.index] for g in gens])
                     for j in range(len(eps)):
-                        actions[j][c.name] = to_env_action(a[j], c.low, c.high)
+                        actions[j][c.name] = c.action_map.to_env(a[j], coins[j][c.index])
                         env_raw[j][c.index].append(np.asarray(obs[j][c.name]))
                     pending.append((c, x, a, logp, v, cobs))
                 out = self.vec.step(actions)
