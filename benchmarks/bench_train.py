@@ -4,9 +4,9 @@ defaults, at several seeds, each evaluated against the baselines on held-out epi
     python benchmarks/bench_train.py --json benchmarks/results/bench_train.json
            [--seeds 3] [--rounds 100] [--eval-episodes 10] [--speed-118 1]
 
-Written: per seed the evaluation of every policy (``trained``: the mean action;
-``trained_moving``: the D-FACTS set-points drawn from the learned policy, the rest at its
-mean; the scripted ``zero``, ``random``, ``max_mtd``, ``eta_rule``), their mean and std over
+Written: per seed the evaluation of every policy (``trained``: the mean action, its D-FACTS
+directions drawn by the actuator; ``trained_sampled``: a draw from the policy PPO trained; the
+scripted ``zero``, ``random``, ``max_mtd``, ``eta_rule``), their mean and std over
 the seeds, the learning curve (mean episodic reward per round, mean and std over seeds), the
 wall time of the run split into environment stepping and learning, and the checks the issue
 asks for:
@@ -40,6 +40,7 @@ FIGS = ("mean_reward", "step_recall", "stealthy_burst_recall", "sparse_burst_rec
 
 
 def one_run(preset: str, seed: int, rounds: int, eval_episodes: int) -> dict:
+    from fedrl.cli.train import auto_envs
     from fedrl.env import make_env
     from fedrl.train.config import TrainConfig
     from fedrl.train.evaluate import evaluate
@@ -49,7 +50,8 @@ def one_run(preset: str, seed: int, rounds: int, eval_episodes: int) -> dict:
     env = make_env(preset, seed=seed)
     env.reset(seed=seed)
     calib_s = time.perf_counter() - t0
-    cfg = TrainConfig(preset=preset, seed=seed, rounds=rounds)
+    cfg = TrainConfig(preset=preset, seed=seed, rounds=rounds,
+                      envs=auto_envs(TrainConfig().episodes))
     tr = Trainer(cfg, None, calibration=env.calibration_state())
     rows = []
     t1 = time.perf_counter()
@@ -100,13 +102,18 @@ def checks(summary: dict, runs: list[dict]) -> dict:
             "pooled_z": float((last.mean() - first.mean()) / max(se, 1e-12))}
     rise["pass"] = rise["pooled_z"] > 3 and all(z > 3 for z in rise["per_seed_z"])
     beats = {}
-    for t in ("trained", "trained_moving"):
+    for t in ("trained", "trained_sampled"):
         beats[t] = {}
         for b in ("zero", "random", "max_mtd", "eta_rule"):
-            beats[t][b] = {
-                "reward": summary[t]["mean_reward"]["mean"] > summary[b]["mean_reward"]["mean"],
-                "stealthy_burst_recall": summary[t]["stealthy_burst_recall"]["mean"]
-                > summary[b]["stealthy_burst_recall"]["mean"]}
+            row = {}
+            for k in ("mean_reward", "stealthy_burst_recall"):
+                # paired: every policy of a seed runs the same held-out episodes
+                d = np.array([r["evaluation"][t][k] - r["evaluation"][b][k] for r in runs])
+                row[k] = {"diff_per_seed": d.tolist(), "diff_mean": float(d.mean()),
+                          "diff_stderr": float(d.std(ddof=1) / np.sqrt(d.size))
+                          if d.size > 1 else float("nan"),
+                          "better": bool(d.mean() > 0), "at_least": bool(d.mean() >= 0)}
+            beats[t][b] = row
         beats[t]["mean_fpr_at_most_0.02"] = summary[t]["mean_fpr"]["mean"] <= 0.02
     return {"learning_curve_rises": rise, "beats_baselines": beats}
 

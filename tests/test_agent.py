@@ -111,6 +111,14 @@ def test_the_amplitude_map_moves_devices_by_the_chosen_amount_in_drawn_direction
         amap.to_env(null)
     with pytest.raises(ValueError, match="symmetric"):
         ActionMap(np.array([-0.1, 0.0]), high[:2], slice(0, 2))
+    # shared: one amplitude for both devices, the policy's vector one entry shorter
+    one = ActionMap(low, high, slice(0, 2), shared=True)
+    assert one.size == 3 and one.mtd == slice(0, 1)
+    x = one.to_env(np.array([0.0, 0.5, -1.0]), rng)
+    assert np.abs(x[:2]) == pytest.approx([0.1, 0.1]) and x[2:] == pytest.approx([0.5, 0.0])
+    assert one.status_quo() == pytest.approx([-1.0, 0.0, -1.0])
+    with pytest.raises(ValueError, match="entries"):
+        one.to_env(np.zeros(4), rng)
     # without an amplitude slice it is the plain affine map
     plain = ActionMap(low, high)
     assert plain.to_env(np.array([1.0, 0.0, 0.5, -1.0])) == pytest.approx([0.2, 0.0, 0.5, 0.0])

@@ -147,38 +147,60 @@ class ActionMap:
     so a Gaussian mean over signed set-points sits at the saddle 0 and learns the magnitude only
     through its spread; and the amplitude carries the cost (``w_mtd``). The draw is an
     independent coin, not part of the learned distribution, so PPO's log-probabilities are those
-    of ``u``. ``max_mtd`` is this map at amplitude 1.
+    of ``u``. ``max_mtd`` is this map at amplitude 1. ``shared``: one amplitude for all of the
+    microgrid's devices (one policy entry instead of one per device).
     """
 
-    def __init__(self, low: np.ndarray, high: np.ndarray, amplitude: slice | None = None):
+    def __init__(self, low: np.ndarray, high: np.ndarray, amplitude: slice | None = None,
+                 shared: bool = False):
         self.low = np.asarray(low, float)
         self.high = np.asarray(high, float)
         self.amplitude = amplitude
+        self.shared = bool(shared) and amplitude is not None
         if amplitude is not None and not np.allclose(self.low[amplitude], -self.high[amplitude]):
             raise ValueError("amplitude entries need symmetric bounds (low = -high)")
+        n = 0 if amplitude is None else amplitude.stop - amplitude.start
+        # where the D-FACTS amplitudes sit in the policy's own action vector
+        self.mtd = None if amplitude is None else \
+            slice(amplitude.start, amplitude.start + (1 if self.shared else n))
+        self._n_mtd = n
 
     @property
     def size(self) -> int:
-        return self.low.size
+        """The policy's action size (one entry fewer per extra device when ``shared``)."""
+        return self.low.size - (self._n_mtd - 1 if self.shared and self._n_mtd else 0)
+
+    def _expand(self, u: np.ndarray) -> np.ndarray:
+        if not self.shared or not self._n_mtd:
+            return u
+        i = self.amplitude.start
+        return np.concatenate([u[:i], np.repeat(u[i], self._n_mtd), u[i + 1:]])
 
     def to_env(self, u: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """The physical action of normalised ``u``; ``rng`` draws the D-FACTS directions
         (required when ``amplitude`` is set)."""
+        u = np.asarray(u, float)
+        if u.size != self.size:
+            raise ValueError(f"the policy's action has {u.size} entries, the map {self.size}")
+        u = self._expand(u)
         out = to_env_action(u, self.low, self.high)
         if self.amplitude is not None:
             if rng is None:
                 raise ValueError("an amplitude action map needs a generator for the directions")
             sl = self.amplitude
-            amp = 0.5 * (np.clip(np.asarray(u, float)[sl], -1.0, 1.0) + 1.0)
+            amp = 0.5 * (np.clip(u[sl], -1.0, 1.0) + 1.0)
             signs = np.where(rng.random(amp.size) < 0.5, -1.0, 1.0)
             out[sl] = signs * amp * self.high[sl]
         return out
 
     def status_quo(self) -> np.ndarray:
         """The normalised action of doing nothing: no MTD, no BES or tie request, connected."""
-        u = from_env_action(np.zeros(self.size), self.low, self.high)
+        u = from_env_action(np.zeros(self.low.size), self.low, self.high)
         if self.amplitude is not None:
             u[self.amplitude] = -1.0
+        if self.shared and self._n_mtd:
+            i = self.amplitude.start
+            u = np.concatenate([u[:i + 1], u[self.amplitude.stop:]])
         return u
 
 

@@ -4,9 +4,9 @@ Paper (Algorithm 1, Experimental Setup): R = 100 rounds, K = 48 steps, minibatch
 epochs, actor lr 3e-4, critic lr 1e-3, gamma 0.99, GAE lambda 0.95, clip 0.2, entropy 0.01,
 value 0.5, max grad norm 0.5, trim ratio beta = 0.25, sigma_DP = 0.01. Ours where it is silent
 (each measured or standard, see the README): ``episodes`` (E_ep) = 6 per round, an encoder of
-one hidden layer of 128 and a 128 embedding, heads of 64, initial log-std -0.5 (1.0 for the
-D-FACTS set-points: moving target defence is exploration the critic must see), Adam eps 1e-5,
-orthogonal init, per-minibatch advantage normalisation, value clipping, a running observation
+one hidden layer of 128 and a 128 embedding, heads of 64, initial log-std -0.5 (0 for the
+MTD amplitude, one per MG, which starts at half the devices' range: see the README), Adam eps
+1e-5, orthogonal init, per-minibatch advantage normalisation, value clipping, a running observation
 normaliser private to each MG.
 """
 
@@ -53,9 +53,10 @@ class TrainConfig:
     embed: int = 128
     head_hidden: int = 64
     log_std_init: float = -0.5        # every action's initial log-std (normalised units) ...
-    log_std_dfacts: float = 1.0       # ... but the D-FACTS set-points', which start wider
+    log_std_dfacts: float = 0.0       # ... but the MTD amplitude's, which starts wider
     mtd_action: str = "amplitude"     # D-FACTS: amplitude, directions drawn (or "setpoint")
-    mtd_init: float = 0.0             # the D-FACTS amplitude the policy starts at (0: no MTD)
+    mtd_shared: bool = True           # one amplitude for all of an MG's D-FACTS devices
+    mtd_init: float = 0.5             # the MTD amplitude the policy starts at (0: none)
     torch_threads: int = 1
     reward_window: int = 1             # R_i: the client's mean step reward over this many rounds
     env: dict = field(default_factory=dict)    # make_env overrides

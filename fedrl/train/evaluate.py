@@ -53,7 +53,9 @@ class TrainedPolicy:
         for a, ms, ns, sl in zip(state["agents"], state["models"], state["obs_rms"],
                                  state["dfacts_slices"]):
             lo, hi = (np.asarray(v, float) for v in state["bounds"][a])
-            m = ActorCritic(state["obs_dim"], len(lo), hidden=cfg.hidden, embed=cfg.embed,
+            amap = ActionMap(lo, hi, slice(*sl) if cfg.mtd_action == "amplitude" else None,
+                             shared=cfg.mtd_shared)
+            m = ActorCritic(state["obs_dim"], amap.size, hidden=cfg.hidden, embed=cfg.embed,
                             head_hidden=cfg.head_hidden, critic_inputs=crit)
             m.load_state_dict(ms)
             m.eval()
@@ -61,8 +63,7 @@ class TrainedPolicy:
             rms.load_state_dict(ns)
             models.append(m)
             norms.append(rms)
-            maps.append(ActionMap(lo, hi, slice(*sl) if cfg.mtd_action == "amplitude"
-                                  else None))
+            maps.append(amap)
         return cls(models, norms, state["agents"], maps, deterministic=deterministic,
                    seed=seed)
 

@@ -147,7 +147,7 @@ class Trainer:
     def _action_map(self, i: int) -> ActionMap:
         low, high = self.bounds[self.agents[i]]
         amp = self.dfacts_slices[i] if self.cfg.mtd_action == "amplitude" else None
-        return ActionMap(low, high, amp)
+        return ActionMap(low, high, amp, shared=self.cfg.mtd_shared)
 
     def _make_clients(self) -> list[Client]:
         cfg = self.cfg
@@ -162,11 +162,11 @@ class Trainer:
                 # the policy starts at the operator's status quo: no MTD, no BES or tie
                 # request, connected (alpha_iso = 0, the bottom of its range)
                 null = amap.status_quo()
-                if cfg.mtd_action == "amplitude":
-                    null[self.dfacts_slices[i]] = 2.0 * cfg.mtd_init - 1.0
-                log_std = np.full(low.size, cfg.log_std_init)
-                log_std[self.dfacts_slices[i]] = cfg.log_std_dfacts
-                m = ActorCritic(self.obs_dim, low.size, hidden=cfg.hidden, embed=cfg.embed,
+                if amap.mtd is not None:
+                    null[amap.mtd] = 2.0 * cfg.mtd_init - 1.0
+                log_std = np.full(amap.size, cfg.log_std_init)
+                log_std[amap.mtd or self.dfacts_slices[i]] = cfg.log_std_dfacts
+                m = ActorCritic(self.obs_dim, amap.size, hidden=cfg.hidden, embed=cfg.embed,
                                 head_hidden=cfg.head_hidden, log_std_init=log_std,
                                 critic_inputs=crit, mean_init=null)
             if cfg.mode == "central":
