@@ -1,5 +1,5 @@
 """The ``brfed`` command line: one module per job (``grid``: pf, opf; ``audit``; ``simulate``;
-``train``: train, evaluate; ``federation``: privacy, study byzantine), sharing
+``train``: train, evaluate; ``federation``: privacy; ``study``: the paper's studies), sharing
 :mod:`fedrl.cli.common`.
 
 Every sub-command prints a readable report, or with ``--json`` one JSON object on stdout whose
@@ -21,7 +21,7 @@ from fedrl.cli.common import EXIT_INPUT, EXIT_INTERRUPTED, InputError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from fedrl.cli import audit, federation, grid, simulate, train
+    from fedrl.cli import audit, federation, grid, simulate, study, train
 
     p = argparse.ArgumentParser(
         prog="brfed",
@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="CASE is a bundled case (case30, case118) or a path to a MATPOWER .m file. "
                "Run 'brfed COMMAND --help' for each command's options.")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module in (grid, audit, simulate, train, federation):
+    for module in (grid, audit, simulate, train, federation, study):
         module.add_parsers(sub)
     return p
 

@@ -82,25 +82,16 @@ def add_parsers(sub) -> None:
     pr.add_argument("--json", action="store_true", help="print one JSON object")
     pr.set_defaults(func=cmd_privacy)
 
-    st = sub.add_parser("study", help="the paper's studies that need no training",
-                        description="Studies of the paper. byzantine: the robustness of the "
-                                    "aggregation rules on synthetic updates (fig:bzt).")
-    st_sub = st.add_subparsers(dest="study", metavar="STUDY", required=True)
-    bz = st_sub.add_parser(
-        "byzantine", help="aggregation rules under Byzantine clients (synthetic updates)",
-        description="Honest updates around a common mean, one or more Byzantine clients under "
-                    "each attack (scaled, gaussian, sign_flip, alie, ipm, score_lying); per "
-                    "rule the aggregation error ||agg - mean(honest)||, each attack's deviation "
-                    "relative to the benign update norm, and each rule's error reduction "
-                    "relative to FedAvg; a bar chart.")
+
+def add_synthetic_byzantine_options(bz: argparse.ArgumentParser) -> None:
+    """The synthetic Byzantine study's options (``brfed study byzantine`` without
+    ``--training``)."""
     bz.add_argument("--dim", type=int, default=1000, help="update dimension (1000)")
     bz.add_argument("--clients", type=int, default=4, help="clients M (4)")
     bz.add_argument("--byzantine", type=int, default=1, help="Byzantine clients (1)")
-    bz.add_argument("--seeds", type=int, default=20, help="repetitions (20)")
     bz.add_argument("--spread", type=float, default=0.3,
                     help="honest noise norm relative to the mean update norm (0.3)")
     bz.add_argument("--seed", type=int, default=0)
     bz.add_argument("--json", metavar="PATH", help="write the results to this JSON file")
     bz.add_argument("--plot", metavar="PNG",
                     help="bar chart (default: beside --json, with a .png suffix)")
-    bz.set_defaults(func=cmd_study)

@@ -101,20 +101,30 @@ def _policy_summary(log: list[dict], env, episodes: int) -> dict:
 
 
 def evaluate(final_state: dict, *, episodes: int = 10, seed: int = EVAL_SEED,
-             baselines: tuple[str, ...] = BASELINES, progress=None) -> dict:
-    """Every policy over the same ``episodes`` held-out episodes (see the module docstring)."""
+             baselines: tuple[str, ...] = BASELINES, progress=None,
+             trained: tuple[str, ...] = ("trained", "trained_sampled"),
+             env_overrides: dict | None = None, recalibrate: bool = False) -> dict:
+    """Every policy over the same ``episodes`` held-out episodes (see the module docstring).
+
+    ``trained`` picks the learned variants to run; ``env_overrides`` changes the environment
+    the run was trained in (a sensitivity study); ``recalibrate`` fits the detector again in that
+    environment instead of using the run's calibration (as an operator would for new meters)."""
     from fedrl.env import make_env
 
     cfg = TrainConfig.from_dict(final_state["config"])
-    env = make_env(cfg.preset, seed=cfg.seed, calibration=final_state["calibration"],
-                   **cfg.env)
-    policies = {"trained": TrainedPolicy.from_final(final_state, seed=seed),
-                "trained_sampled": TrainedPolicy.from_final(final_state, deterministic=False,
-                                                            seed=seed)}
+    env = make_env(cfg.preset, seed=cfg.seed,
+                   calibration=None if recalibrate else final_state["calibration"],
+                   **{**cfg.env, **(env_overrides or {})})
+    policies = {}
+    if "trained" in trained:
+        policies["trained"] = TrainedPolicy.from_final(final_state, seed=seed)
+    if "trained_sampled" in trained:
+        policies["trained_sampled"] = TrainedPolicy.from_final(final_state, deterministic=False,
+                                                               seed=seed)
     for b in baselines:
         policies[b] = make_policy(b, seed)
     out = {"episodes": episodes, "seed": seed, "preset": cfg.preset, "mode": cfg.mode,
-           "policies": {}}
+           "env_overrides": dict(env_overrides or {}), "policies": {}}
     for name, pol in policies.items():
         env.reset_islanding_statistics()
         log = run_episodes(env, pol, episodes, seed=seed)

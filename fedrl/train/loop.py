@@ -131,6 +131,8 @@ class Trainer:
         self.rounds_done = 0
         self.reward_history: list[list[float]] = [[] for _ in self.clients]
         self.last_uploads: list[bytes] = []
+        # clients that run PPO (None: all); the others act with frozen models (a transfer study)
+        self.trainable: set[int] | None = None
 
     # ------------------------------------------------------------------ setup
     def _spaces(self) -> None:
@@ -337,6 +339,8 @@ class Trainer:
             ppo_stats = {c.name: st for c in self.clients}
         else:
             for c, b in zip(self.clients, batches):
+                if self.trainable is not None and c.index not in self.trainable:
+                    continue                        # a frozen client acts but does not learn
                 g = torch.Generator().manual_seed(_seed(cfg.seed, STREAM_MINIBATCH, r, c.index))
                 ppo_stats[c.name] = ppo_update([c.model], c.optimizer, [b], cfg.ppo, g)
         for c in self.clients:                      # statistics for the next round's inputs

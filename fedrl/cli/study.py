@@ -1,0 +1,185 @@
+"""brfed study: the paper's experiments, each one command (train or reuse runs, evaluate,
+write tables and figures under ``--root``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from fedrl.cli.common import EXIT_INTERRUPTED, EXIT_OK, InputError, json_safe
+
+HELP = {
+    "fl-vs-local": "tab:flnofl_real and fig:detrate_quality: FL against Non-FL, cross-MG "
+                   "transfer of the encoder",
+    "aggregation": "tab:agg and fig:confusion: the five aggregation rules",
+    "byzantine": "fig:bzt: Byzantine clients (synthetic updates; --training: real PPO "
+                 "updates from training)",
+    "islanding": "tab:island_real and tab:fl_improvements: islanding, FL against Non-FL",
+    "detection": "FDI-detection performance per MG of the FL defender",
+    "sensitivity": "fig:tornado: detection quality and recall over eight parameters",
+    "privacy": "reward and recall against epsilon over sigma_DP; per-round cost of DP and "
+               "of each rule",
+}
+
+
+def _settings(args: argparse.Namespace):
+    from fedrl.studies.paper import Settings
+    from fedrl.train.config import PRESETS
+
+    presets = tuple(p.strip() for p in args.presets.split(",") if p.strip())
+    bad = [p for p in presets if p not in PRESETS]
+    if not presets or bad:
+        raise InputError(f"--presets: {', '.join(bad) or 'none given'}; known: "
+                         f"{', '.join(PRESETS)}")
+    for name, v, lo in (("--seeds", args.seeds, 1), ("--rounds", args.rounds, 1),
+                        ("--episodes", args.episodes, 1),
+                        ("--transfer-rounds", args.transfer_rounds, 0)):
+        if v < lo:
+            raise InputError(f"{name} must be >= {lo}, got {v}")
+    env = {"k_steps": args.k_steps} if args.k_steps else None
+    if args.k_steps is not None and args.k_steps < 4:
+        raise InputError(f"--k-steps must be >= 4, got {args.k_steps}")
+    return Settings(presets=presets, seeds=args.seeds, rounds=args.rounds,
+                    episodes=args.episodes, transfer_rounds=args.transfer_rounds, env=env)
+
+
+def cmd_paper_study(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from fedrl.cli.train import auto_envs
+    from fedrl.studies.paper import plan, run_study
+    from fedrl.studies.runs import RunStore
+
+    if args.study == "byzantine":
+        if not args.training:
+            from fedrl.cli.federation import cmd_study
+            args.seeds = 20 if args.seeds is None else args.seeds
+            return cmd_study(args)
+        args.seeds = 3 if args.seeds is None else args.seeds
+    s = _settings(args)
+    root = args.root
+    try:
+        os.makedirs(root, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--root {root}: {exc.strerror}") from None
+    if not os.access(root, os.W_OK):
+        raise InputError(f"--root {root}: not writable")
+    envs = args.envs if args.envs is not None else auto_envs(6)
+    if envs < 1:
+        raise InputError(f"--envs must be >= 1, got {envs}")
+    store = RunStore(root, envs=envs)
+    todo = plan(args.study, s)
+    missing = [c for c in todo if not store.is_finished(c)]
+    if args.dry_run:
+        out = {"study": args.study, "runs": len(todo), "to_train": len(missing),
+               "rounds_to_train": sum(c.rounds for c in missing),
+               "configs": [{"folder": str(store.folder(c).root), "finished": c not in missing}
+                           for c in todo]}
+        if args.json and args.study != "byzantine":
+            print(json.dumps(out))
+        else:
+            print(f"brfed study {args.study}: {len(todo)} runs, {len(missing)} to train "
+                  f"({out['rounds_to_train']} rounds), the rest reused")
+            for c in out["configs"]:
+                print(f"  {'reuse' if c['finished'] else 'train'}  {c['folder']}")
+        return EXIT_OK
+    bar = tqdm(total=sum(c.rounds for c in missing), desc=f"study {args.study}",
+               unit="round", file=sys.stderr, disable=args.quiet, dynamic_ncols=True)
+    evals = [0]
+
+    def progress(what: str, n: int) -> None:
+        if what == "round":
+            bar.update(n)
+        else:
+            evals[0] += n
+            bar.set_postfix_str(f"{evals[0]} policies evaluated", refresh=True)
+    store.progress = progress
+    try:
+        payload = run_study(args.study, store, s, root)
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"brfed study: interrupted; finished rounds are checkpointed under {root}/runs "
+              "and the same command resumes", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        bar.close()
+    folder = os.path.join(root, args.study)
+    if args.study == "byzantine" and args.json:
+        with open(args.json, "w") as fh:
+            json.dump(json_safe(payload), fh, indent=2)
+    elif args.json:
+        print(json.dumps(json_safe(payload)))
+        return EXIT_OK
+    for name in sorted(os.listdir(folder)):
+        if name.endswith(".md"):
+            with open(os.path.join(folder, name)) as fh:
+                print(fh.read())
+    print(f"wrote {folder} (tables as .md and .csv, figures as .png, result.json) in "
+          f"{payload['wall_s']:.0f} s")
+    return EXIT_OK
+
+
+def _common(p: argparse.ArgumentParser, byzantine: bool = False) -> None:
+    p.add_argument("--presets", default="ieee30,ieee118",
+                   help="comma-separated clusters (ieee30,ieee118)")
+    if byzantine:
+        p.add_argument("--seeds", type=int, default=None,
+                       help="training seeds 0..N-1 with --training (3); repetitions of the "
+                            "synthetic study without it (20)")
+    else:
+        p.add_argument("--seeds", type=int, default=3, help="training seeds 0..N-1 (3)")
+    p.add_argument("--rounds", type=int, default=100, help="rounds per training run (100)")
+    p.add_argument("--episodes", type=int, default=10,
+                   help="held-out evaluation episodes per run (10)")
+    p.add_argument("--transfer-rounds", type=int, default=10, dest="transfer_rounds",
+                   help="fl-vs-local: head-training rounds of the cross-MG transfer (10; 0 "
+                        "skips it)")
+    p.add_argument("--k-steps", type=int, default=None, dest="k_steps",
+                   help="steps per episode (the paper's 48; smaller only to try a study "
+                        "quickly)")
+    p.add_argument("--root", default="studies",
+                   help="where runs (ROOT/runs) and study outputs (ROOT/STUDY) go (studies)")
+    p.add_argument("--envs", type=int, default=None,
+                   help="worker processes per training run (2 on 2+ cores)")
+    p.add_argument("--dry-run", action="store_true", dest="dry_run",
+                   help="list the runs the study needs and which are already finished")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_parsers(sub) -> None:
+    st = sub.add_parser(
+        "study", help="the paper's experiments: train or reuse runs, evaluate, write tables",
+        description="The paper's tables and figures, one command each. A study trains the "
+                    "runs it needs (or reuses finished ones: runs are stored by a hash of "
+                    "their configuration under ROOT/runs and shared by every study), "
+                    "evaluates them on held-out episodes and writes ROOT/STUDY/ with CSV and "
+                    "markdown tables (ours as mean +- std over seeds, the paper's numbers in "
+                    "brackets), PNG figures and result.json. Interrupted studies resume from "
+                    "the last finished round of each run.",
+        epilog="Example: brfed study fl-vs-local --presets ieee30 --seeds 3. Each run takes "
+               "about 4 minutes on ieee30 and 8 on ieee118 on 2 cores; --dry-run shows how "
+               "many a study needs.")
+    st_sub = st.add_subparsers(dest="study", metavar="STUDY", required=True)
+    for name, text in HELP.items():
+        p = st_sub.add_parser(name, help=text, description=text + ".")
+        if name == "byzantine":
+            p.description = (
+                "fig:bzt. With --training: Byzantine clients inside real training runs (one "
+                "attacker, the last MG, per attack scaled, gaussian, sign_flip, label_flip); "
+                "every round every rule aggregates the very uploads the server received, "
+                "giving each attack's deviation and each rule's error against the honest "
+                "mean on real PPO encoder updates, and the attacker's effect on the trained "
+                "defender per rule. Without --training: the synthetic study (honest updates "
+                "around a common mean, each attack in turn, --dim, --clients, --byzantine, "
+                "--spread, --seed, --plot).")
+            _common(p, byzantine=True)
+            p.add_argument("--training", action="store_true",
+                           help="real PPO encoder updates from training runs")
+            from fedrl.cli.federation import add_synthetic_byzantine_options
+            add_synthetic_byzantine_options(p)
+        else:
+            _common(p)
+            p.add_argument("--json", action="store_true", help="print result.json's content")
+        p.set_defaults(func=cmd_paper_study)

@@ -1,0 +1,162 @@
+"""Finished training runs, found by their configuration: what every study stands on.
+
+A study asks the :class:`RunStore` for a :class:`~fedrl.train.config.TrainConfig`; the store
+returns the run from ``ROOT/runs/<preset>-<mode>-<rule>-s<seed>-<key>/`` when it is finished,
+resumes it from its last checkpoint when it is not, and trains it otherwise. ``<key>`` is
+:meth:`TrainConfig.key` (a hash of everything that changes the result, not of ``envs``), so a
+run is trained once and shared by every study that needs it. Evaluations are cached beside the
+run, keyed by their own settings. Detector calibrations are cached per (preset, seed,
+environment options): calibrating is the slow part of a first reset, and runs that differ only
+in the learner share it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from fedrl.train.config import TrainConfig
+from fedrl.train.runfolder import RunFolder, RunFolderError, atomic_write_text
+
+Progress = Callable[[str, int], None]       # (what, units done since the last call)
+
+
+def _hash(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+@dataclass
+class StoredRun:
+    """A finished run: its folder, configuration, per-round metrics and deployed models."""
+
+    folder: RunFolder
+    config: TrainConfig
+    metrics: list[dict]
+
+    @property
+    def final(self) -> dict:
+        return self.folder.load_final()
+
+    def extra(self, name: str) -> list[dict]:
+        """Rows a study recorded beside the metrics while the run trained (``name.jsonl``)."""
+        path = self.folder.root / f"{name}.jsonl"
+        if not path.exists():
+            return []
+        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+class RunStore:
+    """Runs and evaluations under ``root``, reused by configuration (see the module doc)."""
+
+    def __init__(self, root: str | Path, *, envs: int = 1,
+                 progress: Progress | None = None) -> None:
+        self.root = Path(root)
+        self.envs = envs
+        self.progress = progress
+
+    # ------------------------------------------------------------------ paths
+    def folder(self, cfg: TrainConfig) -> RunFolder:
+        name = f"{cfg.preset}-{cfg.mode}-{cfg.aggregator}-s{cfg.seed}-{cfg.key()}"
+        return RunFolder(self.root / "runs" / name)
+
+    def is_finished(self, cfg: TrainConfig) -> bool:
+        return (self.folder(cfg).final / "model.pt").exists()
+
+    def _calibration(self, cfg: TrainConfig) -> dict:
+        path = self.root / "calibrations" / \
+            f"{cfg.preset}-s{cfg.seed}-{_hash(cfg.env)}.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        from fedrl.env import make_env
+        env = make_env(cfg.preset, seed=cfg.seed, **cfg.env)
+        env.reset(seed=cfg.seed)
+        state = env.calibration_state()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(state))
+        return state
+
+    # ------------------------------------------------------------------ runs
+    def run(self, cfg: TrainConfig, *, recorders: dict | None = None) -> StoredRun:
+        """The finished run of ``cfg``: reused, resumed or trained now.
+
+        ``recorders``: ``{name: fn(trainer) -> hook}`` installed on a run that trains here;
+        each ``hook(round, ...)`` row it returns is appended to ``name.jsonl`` (see
+        :func:`fedrl.studies.paper.aggregation_probe`). A finished run is never retrained for
+        a recorder it lacks: ask for it before the run exists, or delete the run."""
+        from fedrl.train.loop import Trainer
+
+        cfg = TrainConfig.from_dict({**cfg.to_dict(), "envs": self.envs})
+        run = self.folder(cfg)
+        if self.is_finished(cfg):
+            return StoredRun(run, cfg, run.read_metrics())
+        start, state = 0, None
+        if run.config_path.exists():
+            stored = TrainConfig.from_dict(run.read_config()["train"])
+            if stored.key() != cfg.key():
+                raise RunFolderError(f"{run.root} holds a run of another configuration")
+            latest = run.latest_checkpoint()
+            if latest is not None:
+                start, state = latest
+        else:
+            run.check_fresh()
+            run.write_config(cfg.to_dict(), {"study": True})
+        calibration = self._calibration(cfg)
+        atomic_write_text(run.root / "calibration.json", json.dumps(calibration))
+        trainer = Trainer(cfg, run, calibration=calibration)
+        if state is not None:
+            trainer.load_state_dict(state)
+        run.truncate_metrics(start)
+        hooks = {}
+        for name, make in (recorders or {}).items():
+            path = run.root / f"{name}.jsonl"
+            kept = [line for line in (path.read_text().splitlines() if path.exists() else [])
+                    if line.strip() and json.loads(line)["round"] < start]
+            atomic_write_text(path, "".join(k + "\n" for k in kept))
+            hooks[name] = make(trainer)
+
+        def on_round(row: dict) -> None:
+            for name, hook in hooks.items():
+                rec = hook.pop_row()
+                if rec is not None:
+                    with open(run.root / f"{name}.jsonl", "a") as fh:
+                        fh.write(json.dumps(rec) + "\n")
+            if self.progress is not None:
+                self.progress("round", 1)
+        trainer.on_round = on_round
+        if self.progress is not None and start:
+            self.progress("round", start)
+        try:
+            trainer.train()
+        finally:
+            trainer.close()
+        rows = run.read_metrics()
+        from fedrl.plots import plot_training_curves
+        plot_training_curves(rows, run.root / "curves.png",
+                             f"{cfg.preset}, {cfg.mode}, {cfg.aggregator}, seed {cfg.seed}")
+        return StoredRun(run, cfg, rows)
+
+    # ------------------------------------------------------------------ evaluations
+    def evaluation(self, run: StoredRun, *, episodes: int, seed: int | None = None,
+                   baselines: tuple[str, ...] = (), trained: tuple[str, ...] = ("trained",),
+                   env_overrides: dict | None = None, recalibrate: bool = False) -> dict:
+        """:func:`fedrl.train.evaluate.evaluate` of ``run``, cached beside it."""
+        from fedrl.train.evaluate import EVAL_SEED, evaluate
+
+        seed = EVAL_SEED if seed is None else seed
+        spec = {"episodes": episodes, "seed": seed, "baselines": list(baselines),
+                "trained": list(trained), "env": env_overrides or {},
+                "recalibrate": recalibrate}
+        path = run.folder.root / "evaluations" / f"{_hash(spec)}.json"
+        if path.exists():
+            return json.loads(path.read_text())["result"]
+        result = evaluate(run.final, episodes=episodes, seed=seed, baselines=baselines,
+                          trained=trained, env_overrides=env_overrides,
+                          recalibrate=recalibrate,
+                          progress=(lambda _: self.progress("policy", 1))
+                          if self.progress is not None else None)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps({"spec": spec, "result": result}, default=float))
+        return result

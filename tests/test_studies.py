@@ -1,0 +1,86 @@
+"""The paper's studies at toy size: runs are trained once and shared, tables carry the paper's
+numbers beside ours, a finished run is reused, a run of another configuration is refused."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from fedrl.studies.paper import PAPER, Settings, plan, run_study
+from fedrl.studies.runs import RunStore, _hash
+from fedrl.train.config import TrainConfig
+from fedrl.train.runfolder import RunFolderError
+
+TINY = Settings(presets=("ieee30",), seeds=1, rounds=1, episodes=1, transfer_rounds=0,
+                env={"k_steps": 8})
+
+
+@pytest.fixture
+def store(tmp_path, calibration30) -> RunStore:
+    """A store whose calibration cache already holds the suite's ieee30 seed-0 calibration
+    (calibrating is what a study's first run would otherwise spend its time on)."""
+    path = tmp_path / "calibrations" / f"ieee30-s0-{_hash(TINY.env)}.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(calibration30))
+    return RunStore(tmp_path)
+
+
+def _runs(store: RunStore) -> list[str]:
+    return sorted(p.name for p in (store.root / "runs").iterdir())
+
+
+def test_fl_vs_local_then_islanding_reuse_the_runs(store, tmp_path):
+    out = tmp_path / "out"
+    payload = run_study("fl-vs-local", store, TINY, out)
+    res = payload["result"]["ieee30"]
+    for mode in ("local", "fl"):
+        m, sd = res[mode]["burst_recall"]
+        assert 0.0 <= m <= 1.0 and sd == 0.0            # one seed: no spread
+        assert np.isfinite(res[mode]["mean_reward"][0])
+    assert set(res["baselines"]) == {"zero", "max_mtd", "eta_rule", "random"}
+    runs = _runs(store)
+    assert len(runs) == 2 and {r.split("-")[1] for r in runs} == {"local", "fl"}
+    md = (out / "fl-vs-local").glob("*.md")
+    text = "".join(p.read_text() for p in md)
+    assert f"[{PAPER['flnofl']['ieee30']['recall_pct'][1]}]" in text   # paper beside ours
+    assert json.loads((out / "fl-vs-local" / "result.json").read_text())["study"] == \
+        "fl-vs-local"
+    # islanding and detection stand on the same FL / Non-FL runs: nothing new is trained
+    stamp = {r: (store.root / "runs" / r / "final" / "model.pt").stat().st_mtime_ns
+             for r in runs}
+    run_study("islanding", store, TINY, out)
+    run_study("detection", store, TINY, out)
+    assert _runs(store) == runs
+    assert stamp == {r: (store.root / "runs" / r / "final" / "model.pt").stat().st_mtime_ns
+                     for r in runs}
+
+
+def test_store_refuses_a_folder_of_another_configuration(store):
+    cfg = TINY.config("ieee30", 0, mode="local")
+    folder = store.folder(cfg)
+    folder.root.mkdir(parents=True)
+    other = TrainConfig.from_dict({**cfg.to_dict(), "rounds": 7})
+    folder.write_config(other.to_dict(), {"study": True})
+    with pytest.raises(RunFolderError, match="another configuration"):
+        store.run(cfg)
+
+
+def test_plan_lists_each_run_once():
+    s = Settings(presets=("ieee30", "ieee118"), seeds=2, rounds=3)
+    runs = plan("fl-vs-local", s)
+    assert len(runs) == 2 * 2 * 2                       # presets x modes x seeds
+    assert len({c.key() for c in runs}) == len(runs)
+    assert len(plan("islanding", s)) == len(runs)       # the same runs, not new ones
+    with pytest.raises(ValueError, match="unknown study"):
+        run_study("nope", RunStore("/nonexistent"), s, "/nonexistent")
+
+
+def test_study_cli_dry_run(capsys):
+    from fedrl.cli import main
+    assert main(["study", "aggregation", "--presets", "ieee30", "--seeds", "2",
+                 "--rounds", "3", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    for rule in ("fedavg", "median", "trimmed_mean", "krum", "reward_weighted"):
+        assert rule in out
