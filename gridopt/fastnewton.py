@@ -5,10 +5,15 @@ numpy call overhead (about 35 us per iteration on case30, for a few microseconds
 arithmetic). :func:`newton` runs the same iterations — mismatch, Jacobian values on the fixed
 pattern, the fixed-pattern LU of :mod:`gridopt.fastlu`, the polar update — without leaving
 compiled code. It stops where the Python loop would need SuperLU: a refused pivot, or a step
-that does not reduce the mismatch. It then returns the last accepted iterate with
-``NEEDS_PIVOTING`` and the caller finishes with partial pivoting, so results never depend on
-the shortcut. A start whose mismatch is not finite returns ``NOT_FINITE`` at once; nothing in
-the loop raises (a zero voltage magnitude gives a zero Jacobian column, a refused pivot).
+that does not reduce the mismatch *and* was not solved accurately (the residual of the linear
+system, ``max|J dx + f|``, above :data:`STEP_RTOL` times ``max|f|``). An accurate step is taken
+even when the mismatch rises, as MATPOWER's ``newtonpf`` and a pivoting LU take it (on
+case2869pegase the first step from the case's voltages does: recomputing it with SuperLU gave
+the same step and left the rest of the solve in the Python loop). Otherwise it returns the last
+accepted iterate with ``NEEDS_PIVOTING`` and the caller finishes with partial pivoting, so
+results never depend on the shortcut. A start whose mismatch is not finite returns
+``NOT_FINITE`` at once; nothing in the loop raises (a zero voltage magnitude gives a zero
+Jacobian column, a refused pivot).
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ import numpy as np
 from gridopt.fastlu import AVAILABLE
 
 DONE, NEEDS_PIVOTING, NOT_FINITE = 0, 1, 2
+# a Newton step is accurate when max|J dx + f| <= STEP_RTOL * max|f|
+STEP_RTOL = 1e-6
 
 if AVAILABLE:
     import numba
@@ -50,7 +57,7 @@ if AVAILABLE:
     @numba.njit(cache=True, nogil=True)
     def newton(y_indptr, y_indices, y_data, y_rows, diag, v, sbus, pvpq, pq, gather, order,
                perm, a_indptr, a_indices, l_indptr, l_indices, l_data, u_indptr, u_indices,
-               u_data, work, rtol, tol, max_iter):  # pragma: no cover - jitted
+               u_data, work, rtol, tol, max_iter, step_rtol):  # pragma: no cover - jitted
         """Iterate in place on ``v``; returns ``(status, iterations, final mismatch)``."""
         nb, nnz = v.size, y_data.size
         npvpq, n = pvpq.size, pvpq.size + pq.size
@@ -65,6 +72,7 @@ if AVAILABLE:
         v_new = np.empty(nb, np.complex128)
         ibus_new = np.empty(nb, np.complex128)
         f_new = np.empty(n)
+        res = np.empty(n)
         vm, va = np.abs(v), np.angle(v)
         vm_new, va_new = vm.copy(), va.copy()
         it = 0
@@ -99,6 +107,17 @@ if AVAILABLE:
             for p in range(n):
                 b[p] = -f[perm[p]]
             _solve(n, l_indptr, l_indices, l_data, u_indptr, u_indices, u_data, b)
+            # residual of the permuted system J_p y = -f_p: is the step exact to rounding?
+            for p in range(n):
+                res[p] = f[perm[p]]
+            for j in range(n):
+                bj = b[j]
+                for p in range(a_indptr[j], a_indptr[j + 1]):
+                    res[a_indices[p]] += a[p] * bj
+            res_max = 0.0
+            for p in range(n):
+                res_max = max(res_max, abs(res[p]))
+            accurate = res_max <= step_rtol * norm
             vm_new[:] = vm
             va_new[:] = va
             for p in range(n):
@@ -111,7 +130,7 @@ if AVAILABLE:
                 v_new[i] = vm_new[i] * np.exp(1j * va_new[i])
             norm_new = _mismatch(y_indptr, y_indices, y_data, v_new, sbus, pvpq, pq,
                                  ibus_new, f_new)
-            if not norm_new < norm:
+            if not np.isfinite(norm_new) or not (norm_new < norm or accurate):
                 return NEEDS_PIVOTING, it, norm
             it += 1
             vm[:] = vm_new

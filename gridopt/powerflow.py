@@ -122,7 +122,8 @@ class NewtonRaphson:
                 ybus.indptr, ybus.indices, ybus.data, self.net.ybus_rows, self.net.ybus_diag,
                 v, np.asarray(sbus, complex), self.pvpq, self.pq, self._gather, lu.order,
                 lu.perm, lu.a_indptr, lu.a_indices, lu.l_indptr, lu.l_indices, lu.l_data,
-                lu.u_indptr, lu.u_indices, lu.u_data, lu.work, PIVOT_RTOL, tol, max_iter)
+                lu.u_indptr, lu.u_indices, lu.u_data, lu.work, PIVOT_RTOL, tol, max_iter,
+                fastnewton.STEP_RTOL)
             if status == fastnewton.DONE:
                 return v, norm <= tol, it, norm
             if status == fastnewton.NOT_FINITE:

@@ -13,14 +13,19 @@ parameter values; if cvxpy's internal layout ever changes so that the check fail
 falls back to ``cvxpy.Problem.solve`` (still DPP-cached) and says so in ``fallback_reason``.
 Solvers other than OSQP and Clarabel always use that path.
 
-Memory: reading the tensors takes index arrays with one entry per row of cvxpy's
-``(n * n, p + 1)`` and ``(m * (n + 1), p + 1)`` parameter tensors (``n`` variables, ``m``
-constraint rows), so a build needs about ``BUILD_BYTES_PER_SLOT * (n^2 + m (n + 1))`` bytes
-whatever the sparsity (measured: 0.7-1.3 times that on case118 to case2869pegase, DC and SOCP).
-That estimate is made before compiling; a build above :data:`MEMORY_LIMIT_GIB` (default 8
-GiB; the environment variable ``GRIDOPT_OPF_MEMORY_GIB`` or the ``memory_limit_gib`` argument
-overrides it, ``inf`` disables the check) raises :class:`~gridopt.errors.OPFTooLargeError`
-instead of exhausting the machine, and so does a build that runs out of memory anyway.
+Memory: the tensors are read entry by entry (``O(nnz)``: cvxpy's tensors have ``n * n`` and
+``m * (n + 1)`` rows for ``n`` variables and ``m`` constraint rows, ~1e8 on case2869pegase, of
+which only the used ones are touched). The build's peak then is cvxpy's canonicalisation, whose
+largest array is a dense ``(objective variables) x (parameters + 1)`` matrix of the objective's
+coefficients (``cvxpy.utilities.coeff_extractor``), plus a part linear in ``n + m``:
+:func:`estimate_build_bytes` adds the two (``2 x 8`` bytes per dense entry, as measured, and
+:data:`BUILD_BYTES_PER_ROW` per variable or row), before anything is compiled (measured peaks:
+0.8-2.8 times the estimate on case30 to case9241pegase for the DC OPF and up to case300 for the
+SOCP; cvxpy's second-order-cone canonicalisation grows faster than that on larger cases). A
+build above :data:`MEMORY_LIMIT_GIB` (default 8 GiB; the environment variable
+``GRIDOPT_OPF_MEMORY_GIB`` or the ``memory_limit_gib`` argument overrides it, ``inf`` disables
+the check) raises :class:`~gridopt.errors.OPFTooLargeError` instead of exhausting the machine,
+and so does a build that runs out of memory anyway.
 
 Failures are outcomes: an exception inside a solver library, problem data that are not finite
 (or beyond :data:`SOLVER_DATA_LIMIT`, which solvers treat as infinite) and a "solved" status
@@ -46,7 +51,7 @@ FAST_SOLVERS = ("OSQP", "CLARABEL")
 # the build-memory limit (see the module docstring)
 MEMORY_LIMIT_GIB = 8.0
 MEMORY_LIMIT_ENV = "GRIDOPT_OPF_MEMORY_GIB"
-BUILD_BYTES_PER_SLOT = 20.0
+BUILD_BYTES_PER_ROW = 1000.0
 # problem data at or beyond this magnitude are refused before a solve: OSQP treats 1e30 as
 # infinite, and no solver's scaling recovers a problem spanning 1e20 and 1e-3
 SOLVER_DATA_LIMIT = 1e20
@@ -108,10 +113,13 @@ def memory_limit_bytes(limit_gib: float | None = None) -> float:
 
 def estimate_build_bytes(problem: cp.Problem) -> tuple[float, int, int]:
     """``(bytes, n, m)``: the memory a fast-path build of ``problem`` needs (module
-    docstring), from its variable and constraint sizes, before anything is compiled."""
+    docstring), from its sizes, before anything is compiled."""
     n = int(sum(v.size for v in problem.variables()))
     m = int(sum(c.size for c in problem.constraints))
-    return BUILD_BYTES_PER_SLOT * (float(n) * n + float(m) * (n + 1)), n, m
+    n_obj = int(sum(v.size for v in problem.objective.expr.variables()))
+    n_par = int(sum(p.size for p in problem.parameters()))
+    dense = 16.0 * n_obj * (n_par + 1.0)
+    return dense + BUILD_BYTES_PER_ROW * (n + m), n, m
 
 
 def _gib(x: float) -> str:
@@ -132,10 +140,20 @@ def _parametric_rows(value_map: sp.csr_matrix) -> np.ndarray:
     return np.flatnonzero(np.diff(moving.indptr) > 0).astype(np.int64)
 
 
-def _tensor_rows(tensor: sp.spmatrix) -> np.ndarray:
-    """Rows of a parameter tensor with at least one stored entry (explicit zeros kept)."""
-    t = sp.csr_matrix(tensor)
-    return np.flatnonzero(np.diff(t.indptr) > 0)
+def _tensor_rows(tensor: sp.spmatrix) -> tuple[np.ndarray, sp.csr_matrix]:
+    """``(rows, map)``: the sorted rows of a parameter tensor that hold a stored entry
+    (explicit zeros kept) and the tensor restricted to them, ``map[k] = tensor[rows[k]]``.
+
+    Works on the tensor's entries only: cvxpy's tensors have ``n * n`` or ``m * (n + 1)`` rows,
+    ~1e8 on case2869pegase, of which a few thousand are used; converting the tensor to CSR
+    would allocate (and scan) an index array of that length.
+    """
+    t = sp.coo_matrix(tensor)
+    row = np.asarray(t.row, np.int64)
+    rows, pos = np.unique(row, return_inverse=True)
+    out = sp.csr_matrix((t.data, (pos.ravel(), np.asarray(t.col, np.int64))),
+                        shape=(rows.size, t.shape[1]))
+    return rows, out
 
 
 class CompiledProblem:
@@ -163,11 +181,11 @@ class CompiledProblem:
             if need > limit:
                 raise OPFTooLargeError(
                     f"building this OPF would need about {_gib(need)} of memory (n = {n:,} "
-                    f"variables, m = {m:,} constraint rows: ~{BUILD_BYTES_PER_SLOT:g} bytes x "
-                    f"(n^2 + m (n + 1)) for cvxpy's parameter tensors), above the limit of "
+                    f"variables, m = {m:,} constraint rows, most of it cvxpy's dense matrix of "
+                    f"the objective's coefficients per parameter), above the limit of "
                     f"{_gib(limit)}; raise it with memory_limit_gib=... or "
                     f"{MEMORY_LIMIT_ENV}=... if the machine has the memory, or reduce the case "
-                    "(every bus, isolated ones included, is a variable)",
+                    "(fewer parameters or fewer variables in the objective)",
                     estimate_bytes=need, limit_bytes=limit)
             try:
                 self._compile()
@@ -215,31 +233,26 @@ class CompiledProblem:
         qt = sp.csr_matrix(prog.q)
         self._q_map = qt[:n]
         self._d_map = qt[n:n + 1]
-        # --- A and b: tensor of shape (m * (n + 1), p + 1), column-major [A | b]
-        at = sp.csr_matrix(prog.A)
-        m = at.shape[0] // (n + 1)
+        # --- A and b: tensor of shape (m * (n + 1), p + 1), column-major [A | b]; its rows,
+        # sorted, are sorted by (column, row) of [A | b]: the CSC order of A, then b
+        m = prog.A.shape[0] // (n + 1)
         self.m = m
-        rows = _tensor_rows(at)
+        rows, a_map = _tensor_rows(prog.A)
         ai, aj = rows % m, rows // m
-        is_b = aj == n
-        mat = ~is_b
-        order = np.lexsort((ai[mat], aj[mat]))
-        sel = rows[mat][order]
-        self._A_map = at[sel]
-        self._A_indices = ai[mat][order].astype(np.int64)
-        self._A_indptr = np.r_[0, np.cumsum(np.bincount(aj[mat], minlength=n))].astype(np.int64)
-        b_rows = rows[is_b]
-        self._b_map = at[b_rows]
-        self._b_pos = ai[is_b]
+        n_a = int(np.searchsorted(aj, n))           # entries of A; the rest are b's
+        self._A_map = a_map[:n_a]
+        self._A_indices = ai[:n_a].astype(np.int64)
+        self._A_indptr = np.r_[0, np.cumsum(np.bincount(aj[:n_a], minlength=n))].astype(
+            np.int64)
+        self._b_map = a_map[n_a:]
+        self._b_pos = ai[n_a:]
         # --- P: tensor of shape (n * n, p + 1), column-major, symmetric; keep the upper triangle
         if prog.P is not None:
-            pt = sp.csr_matrix(prog.P)
-            prow = _tensor_rows(pt)
+            prow, p_map = _tensor_rows(prog.P)
             pi, pj = prow % n, prow // n
             upper = pi <= pj
-            order = np.lexsort((pi[upper], pj[upper]))
-            self._P_map = pt[prow[upper][order]]
-            self._P_indices = pi[upper][order].astype(np.int64)
+            self._P_map = p_map[np.flatnonzero(upper)]
+            self._P_indices = pi[upper].astype(np.int64)
             self._P_indptr = np.r_[0, np.cumsum(np.bincount(pj[upper], minlength=n))].astype(
                 np.int64)
         else:
