@@ -2,7 +2,10 @@
 defaults, at several seeds, each evaluated against the baselines on held-out episodes.
 
     python benchmarks/bench_train.py --json benchmarks/results/bench_train.json
-           [--seeds 3] [--rounds 100] [--eval-episodes 10] [--speed-118 1]
+           [--seeds 3] [--rounds 100] [--eval-episodes 10] [--speed-118 1] [--root DIR]
+
+With ``--root`` the ieee30 runs come from a study store (``brfed study --root DIR``): the
+same configuration trained once serves both, and the timings are those stored per round.
 
 Written: per seed the evaluation of every policy (``trained``: the mean action, its D-FACTS
 directions drawn by the actuator; ``trained_sampled``: a draw from the policy PPO trained; the
@@ -39,6 +42,28 @@ FIGS = ("mean_reward", "step_recall", "stealthy_burst_recall", "sparse_burst_rec
         "delta_cost_pct", "shed_mwh", "islanded_fraction", "mtd_effort")
 
 
+def stored_run(root: str, preset: str, seed: int, rounds: int, eval_episodes: int) -> dict:
+    """The run of the same configuration from a study store (``brfed study --root``): reused
+    when finished, trained there otherwise; its timings are the stored per-round ones (the
+    machine may have been shared while it trained: ``timing_source`` says so)."""
+    from fedrl.cli.train import auto_envs
+    from fedrl.studies.runs import RunStore
+    from fedrl.train.config import TrainConfig
+    from fedrl.train.evaluate import BASELINES
+
+    store = RunStore(root, envs=auto_envs(TrainConfig().episodes))
+    run = store.run(TrainConfig(preset=preset, seed=seed, rounds=rounds))
+    rows = run.metrics
+    t2 = time.perf_counter()
+    ev = store.evaluation(run, episodes=eval_episodes, baselines=BASELINES,
+                          trained=("trained", "trained_sampled"))
+    return _record(preset, seed, run.config, rows, ev,
+                   {"calibration_s": float("nan"),
+                    "train_s": float(sum(r["wall_s"] for r in rows)),
+                    "eval_s": time.perf_counter() - t2,
+                    "timing_source": f"stored run {run.folder.root}"})
+
+
 def one_run(preset: str, seed: int, rounds: int, eval_episodes: int) -> dict:
     from fedrl.cli.train import auto_envs
     from fedrl.env import make_env
@@ -66,13 +91,19 @@ def one_run(preset: str, seed: int, rounds: int, eval_episodes: int) -> dict:
     t2 = time.perf_counter()
     ev = evaluate(final, episodes=eval_episodes)
     eval_s = time.perf_counter() - t2
+    return _record(preset, seed, cfg, rows, ev,
+                   {"calibration_s": calib_s, "train_s": train_s, "eval_s": eval_s,
+                    "timing_source": "this process"})
+
+
+def _record(preset: str, seed: int, cfg, rows: list[dict], ev: dict, timing: dict) -> dict:
     curve = [r["mean_reward"] for r in rows]
     first, last = np.array(curve[:10]), np.array(curve[-10:])
     se = float(np.sqrt(first.var(ddof=1) / first.size + last.var(ddof=1) / last.size))
     return {"seed": seed, "preset": preset, "config": cfg.to_dict(), "curve": curve,
             "rise": {"first10": float(first.mean()), "last10": float(last.mean()),
                      "stderr": se, "z": float((last.mean() - first.mean()) / max(se, 1e-12))},
-            "timing": {"calibration_s": calib_s, "train_s": train_s, "eval_s": eval_s,
+            "timing": {**timing,
                        "env_s": float(sum(r["env_s"] for r in rows)),
                        "learn_s": float(sum(r["learn_s"] for r in rows)),
                        "round_s_median": float(np.median([r["wall_s"] for r in rows])),
@@ -126,11 +157,14 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--speed-118", type=int, default=1,
                     help="ieee118 runs (timing and evaluation; 0 skips)")
+    ap.add_argument("--root", help="take (or train) the ieee30 runs from this study store "
+                    "(brfed study --root): finished runs are reused, not trained again")
     args = ap.parse_args()
     runs = []
     for seed in range(args.seeds):
         print(f"ieee30 seed {seed} ...", flush=True)
-        runs.append(one_run("ieee30", seed, args.rounds, args.eval_episodes))
+        runs.append(stored_run(args.root, "ieee30", seed, args.rounds, args.eval_episodes)
+                    if args.root else one_run("ieee30", seed, args.rounds, args.eval_episodes))
     summary = summarise(runs)
     curves = np.array([r["curve"] for r in runs])
     out = {"benchmark": "train", "machine": machine(), "rounds": args.rounds,

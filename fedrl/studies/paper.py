@@ -584,6 +584,33 @@ def detection(store: RunStore, s: Settings, out: Path) -> dict:
                 cells.append(cell)
             t.add(f"{p} {a}", *cells)
     t.write(out, "tab_detection")
+    res["knowledge"] = _knowledge_table(store, s, out)
+    return res
+
+
+KNOWLEDGE = ("base", "lag:4", "lag:1", "exact")
+
+
+def _knowledge_table(store: RunStore, s: Settings, out: Path) -> dict:
+    """Beyond the paper: the trained FL defender against attackers that know more of the
+    network (the base topology, the D-FACTS configuration of 4 or 1 steps ago, the present
+    one), with the chi-squared test's certified per-step detection probability of the
+    stealthy steps under the MTD the defender chose (``certified_pd``: the exact law of
+    the residual; the audit's number, step by step)."""
+    keys = ("stealthy_step_recall", "stealthy_burst_recall", "certified_pd", "mean_reward")
+    t = Table("Attacker knowledge against the trained FL defender (mean ± std over seeds)",
+              ["preset / knowledge"] + list(keys))
+    res: dict = {}
+    for p in s.presets:
+        res[p] = {}
+        for kn in KNOWLEDGE:
+            evs = [store.evaluation(store.run(s.config(p, seed)), episodes=s.episodes,
+                                    env_overrides=None if kn == "base" else {"knowledge": kn})
+                   ["policies"]["trained"] for seed in range(s.seeds)]
+            res[p][kn] = {k: mean_std(e[k] for e in evs) for k in keys}
+            t.add(f"{p} {kn}", *(f"{res[p][kn][k][0]:.3f} ± {res[p][kn][k][1]:.3f}"
+                                 for k in keys))
+    t.write(out, "tab_knowledge")
     return res
 
 

@@ -21,6 +21,8 @@ from pathlib import Path
 from fedrl.train.config import TrainConfig
 from fedrl.train.runfolder import RunFolder, RunFolderError, atomic_write_text
 
+# bumped when evaluation results gain or change a field: older cached evaluations are redone
+EVAL_VERSION = 2
 Progress = Callable[[str, int], None]       # (what, units done since the last call)
 
 
@@ -146,7 +148,8 @@ class RunStore:
         from fedrl.train.evaluate import EVAL_SEED, evaluate
 
         seed = EVAL_SEED if seed is None else seed
-        spec = {"episodes": episodes, "seed": seed, "baselines": list(baselines),
+        spec = {"version": EVAL_VERSION, "episodes": episodes, "seed": seed,
+                "baselines": list(baselines),
                 "trained": list(trained), "env": env_overrides or {},
                 "recalibrate": recalibrate}
         path = run.folder.root / "evaluations" / f"{_hash(spec)}.json"

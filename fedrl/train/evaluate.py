@@ -8,7 +8,9 @@ run's environment and calibration) and is summarised by the same code. The JSON 
 ``trained_sampled`` (a draw from the policy PPO trained),
 ``zero``, ``random``, ``max_mtd``, ``eta_rule``, each with ``mean_reward``, ``step_recall``,
 ``stealthy_burst_recall``, ``sparse_burst_recall``, ``precision``, ``mean_fpr``, ``eta_q``,
-``delta_cost_pct``, ``shed_mwh`` (per episode), ``islanding`` (``tab:island_real``) and ``per_mg``.
+``delta_cost_pct``, ``shed_mwh`` (per episode), ``certified_pd`` (the chi-squared test's
+exact detection probability of a stealthy step under the chosen MTD, averaged),
+``islanding`` (``tab:island_real``) and ``per_mg``.
 """
 
 from __future__ import annotations
@@ -96,6 +98,12 @@ def _policy_summary(log: list[dict], env, episodes: int) -> dict:
         row["mean_fpr"] = m["fpr"]
         row["delta_cost_pct"] = 100.0 * m["mean_delta_cost"] / ref_mean if ref_mean else 0.0
         row["shed_mwh"] = m["shed_mwh"] / episodes
+        # the residual test's exact detection probability of each stealthy step under the
+        # D-FACTS set-points the policy chose (chi-squared law of the residual; the audit)
+        pd = [r["mg"][a]["attack"]["certified_pd"] for r in log
+              for a in (agents if who == "mean" else [who])
+              if r["mg"][a]["attack"]["kind"] == "stealthy"]
+        row["certified_pd"] = float(np.mean(pd)) if pd else float("nan")
         out[who] = row
     return out
 
