@@ -123,14 +123,22 @@ def train_autoencoder(U: np.ndarray, hidden: tuple[int, int], epochs: int, lr: f
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     data = torch.as_tensor(U, dtype=torch.float64)
     batch = min(64, data.shape[0])
-    for _ in range(epochs):
-        perm = torch.randperm(data.shape[0], generator=gen)
-        for k in range(0, data.shape[0], batch):
-            xb = data[perm[k:k + batch]]
-            opt.zero_grad()
-            loss = torch.mean((net(xb) - xb) ** 2)
-            loss.backward()
-            opt.step()
+    # one thread: these are 64-row batches through a few small layers, where torch's thread
+    # pool costs more than it gives, and on a busy machine its spinning workers make every
+    # tiny op a millisecond (measured: calibration 6 s alone, 330 s at a load of 5 on 2 cores)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for _ in range(epochs):
+            perm = torch.randperm(data.shape[0], generator=gen)
+            for k in range(0, data.shape[0], batch):
+                xb = data[perm[k:k + batch]]
+                opt.zero_grad()
+                loss = torch.mean((net(xb) - xb) ** 2)
+                loss.backward()
+                opt.step()
+    finally:
+        torch.set_num_threads(threads)
     lin = [mod for mod in net if isinstance(mod, torch.nn.Linear)]
     return _NumpyAutoencoder([(mod.weight.detach().numpy().copy(),
                                mod.bias.detach().numpy().copy()) for mod in lin])

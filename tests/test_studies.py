@@ -84,3 +84,11 @@ def test_study_cli_dry_run(capsys):
     out = capsys.readouterr().out
     for rule in ("fedavg", "median", "trimmed_mean", "krum", "reward_weighted"):
         assert rule in out
+
+
+def test_smoothing_is_a_trailing_mean():
+    from fedrl.studies.paper import _smooth
+    c = np.random.default_rng(0).normal(size=(12, 3))
+    got = _smooth(c, 4)
+    for t in range(12):
+        np.testing.assert_allclose(got[t], c[max(0, t - 3):t + 1].mean(axis=0))

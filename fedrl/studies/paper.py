@@ -187,6 +187,18 @@ def plan(study: str, s: Settings) -> list[TrainConfig]:
     return unique
 
 
+SMOOTH = 5
+
+
+def _smooth(c: np.ndarray, w: int = SMOOTH) -> np.ndarray:
+    """Trailing ``w``-round mean along axis 0 (shorter windows at the start)."""
+    cs = np.cumsum(c, axis=0)
+    out = cs.copy()
+    out[w:] = cs[w:] - cs[:-w]
+    n = np.minimum(np.arange(1, c.shape[0] + 1), w).reshape(-1, *([1] * (c.ndim - 1)))
+    return out / n
+
+
 # --------------------------------------------------------------------------- fl vs local
 def _transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings) -> float:
     """Stealthy burst recall of MG ``dst`` acting with the encoder trained in MG ``src``
@@ -298,7 +310,7 @@ def fl_vs_local(store: RunStore, s: Settings, out: Path) -> dict:
                              constrained_layout=True, squeeze=False)
     for ax, p in zip(axes[0], s.presets):
         for mode, ls in (("fl", "-"), ("local", "--")):
-            c = curves[(p, mode)].mean(axis=0)           # rounds x MGs, mean over seeds
+            c = _smooth(curves[(p, mode)].mean(axis=0))  # rounds x MGs, mean over seeds
             for j in range(c.shape[1]):
                 ax.plot(c[:, j], ls, lw=1, color=f"C{j}",
                         label=f"MG{j + 1} {'BR-FedMAPPO' if mode == 'fl' else 'Non-FL'}")
@@ -306,7 +318,8 @@ def fl_vs_local(store: RunStore, s: Settings, out: Path) -> dict:
         for b, v in res[p]["baselines"].items():
             ax.axhline(v * k, color="grey", lw=0.8, ls=":")
             ax.annotate(b, (0, v * k), fontsize=7, color="grey")
-        ax.set_title(f"fig:detrate_quality — {p}")
+        ax.set_title(f"fig:detrate_quality — {p} (training episodes, {SMOOTH}-round mean; "
+                     "baselines: held-out evaluation)", fontsize=9)
         ax.set_xlabel("round")
         ax.set_ylabel("episodic reward")
         ax.legend(fontsize=6, ncol=2)
