@@ -16,6 +16,8 @@ solve (an island without a reference bus, an overflow) raises
 
 from __future__ import annotations
 
+import threading
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -400,11 +402,51 @@ def _gen_output(net: Network, ybus: sp.csr_matrix, v: np.ndarray, pg: np.ndarray
     return pg_out, qg_out
 
 
+# One ACPowerFlow per live Network (weak keys: a network's copy or pickle starts without one,
+# and the cache never keeps a network alive), stored with a fingerprint of every Network array
+# the solver's admittances and Newton layouts are built from, and a lock (the solver's LU
+# buffers are shared state).
+_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _fingerprint(net: Network) -> bytes:
+    """Bytes of the Network arrays an :class:`ACPowerFlow` depends on: an edit of any of them
+    (``net.x0[k] = ...``, a bus type) changes the fingerprint and so rebuilds the solver."""
+    arrays = (net.f, net.t, net.gen_bus, net.types, net.r, net.x0, net.b_charging, net.tap,
+              net.ysh)
+    return b"".join(np.ascontiguousarray(a).tobytes() for a in arrays) \
+        + np.array([net.n_bus, net.n_branch, net.n_gen]).tobytes()
+
+
+def cached_power_flow(net: Network) -> tuple[ACPowerFlow, threading.Lock]:
+    """The :class:`ACPowerFlow` kept for ``net`` and the lock to hold while solving with it.
+
+    Its Newton layouts, fixed-pattern LU orderings and admittances are built once per network,
+    so a repeated :func:`run_ac_pf` costs the solve (case118: ~2.8 ms -> ~0.3 ms). It is rebuilt
+    whenever an array it was built from has changed since (the cache is keyed on their bytes).
+    """
+    key = _fingerprint(net)
+    entry = _CACHE.get(net)
+    if entry is None or entry[0] != key:
+        entry = (key, ACPowerFlow(net), threading.Lock())
+        _CACHE[net] = entry
+    return entry[1], entry[2]
+
+
 def run_ac_pf(case: Case | Network, *, enforce_q_limits: bool = False, tol: float = 1e-8,
               max_iter: int = 10) -> PowerFlowResult:
-    """MATPOWER-style ``runpf`` on a case: its set-points, its voltages as the start."""
-    net = case if isinstance(case, Network) else Network(case)
-    return ACPowerFlow(net).solve(enforce_q_limits=enforce_q_limits, tol=tol, max_iter=max_iter)
+    """MATPOWER-style ``runpf`` on a case: its set-points, its voltages as the start.
+
+    Given a :class:`~gridopt.network.Network`, the solver is cached for it
+    (:func:`cached_power_flow`, rebuilt if the network's arrays were edited); given a
+    :class:`Case`, a new network is built each call (a case's arrays may be edited between
+    calls, and a Network is a snapshot of its case's topology and branch data)."""
+    if not isinstance(case, Network):
+        return ACPowerFlow(Network(case)).solve(enforce_q_limits=enforce_q_limits, tol=tol,
+                                                max_iter=max_iter)
+    pf, lock = cached_power_flow(case)
+    with lock:
+        return pf.solve(enforce_q_limits=enforce_q_limits, tol=tol, max_iter=max_iter)
 
 
 @dataclass

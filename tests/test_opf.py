@@ -573,3 +573,18 @@ def test_reading_the_tensors_takes_memory_linear_in_their_entries():
         size = built._map.nnz + built.n + built.m
         per_entry[name] = peak / size
     assert max(per_entry.values()) < 3.0 * min(per_entry.values()), per_entry
+
+
+def test_case2869pegase_re_solves_end_decisively_without_a_refined_repeat():
+    """QDLDL's factorisation leaves half of these re-solves 'AlmostSolved' and repeated with
+    refinement; from CLARABEL_FAER_ABOVE on, faer's solves each in one attempt."""
+    opf = DCOPF(matpower_case("case2869pegase"))
+    assert opf.solver == "CLARABEL"
+    rng = np.random.default_rng(0)
+    pd0 = opf.pd0 * opf.base
+    opf.solve(ac_check=False)
+    for _ in range(4):
+        pd = pd0 * (1 + 0.02 * rng.standard_normal(pd0.size))
+        opf.solve(pd_mw=pd, ac_check=False)
+        out = opf.compiled.solve()
+        assert out.status == "optimal" and not out.refined, (out.status, out.iterations)

@@ -248,3 +248,50 @@ def test_case2869pegase_stays_in_the_compiled_loop_and_equals_pypower():
     assert ok
     assert np.max(np.abs(ours.vm - ref["bus"][:, idx.VM])) < 1e-8
     assert np.max(np.abs(ours.va_deg - ref["bus"][:, idx.VA])) < 1e-6
+
+
+def test_run_ac_pf_on_a_network_builds_the_newton_layout_once(monkeypatch):
+    from gridopt import powerflow
+    built = []
+    original = powerflow.NewtonRaphson.__init__
+
+    def counting(self, *args, **kwargs):
+        built.append(1)
+        original(self, *args, **kwargs)
+    monkeypatch.setattr(powerflow.NewtonRaphson, "__init__", counting)
+    net = Network(load_case("case118"))
+    first = run_ac_pf(net)
+    again = [run_ac_pf(net) for _ in range(3)]
+    assert len(built) == 1
+    for res in again:
+        np.testing.assert_array_equal(res.v, first.v)
+    # Q-limit enforcement switches bus types: a second layout, also kept
+    run_ac_pf(net, enforce_q_limits=True)
+    n_after = len(built)
+    run_ac_pf(net, enforce_q_limits=True)
+    assert len(built) == n_after
+
+
+def test_run_ac_pf_on_an_edited_network_never_uses_a_stale_solver():
+    """The cached solver is keyed on the network's arrays: an edited reactance (or shunt, or
+    bus type) gives the answer of a fresh solver, not the cached one's."""
+    net = Network(load_case("case118"))
+    before = run_ac_pf(net)
+    net.x0[5] *= 3.0
+    net.ysh[10] += 0.2j
+    edited = run_ac_pf(net)
+    fresh = ACPowerFlow(net).solve()
+    assert np.max(np.abs(edited.v - before.v)) > 1e-4
+    np.testing.assert_allclose(edited.v, fresh.v, atol=1e-12)
+
+
+def test_a_network_with_a_cached_solver_pickles_and_copies_without_it():
+    import copy
+    import pickle
+
+    from gridopt import powerflow
+    net = Network(load_case("case30"))
+    first = run_ac_pf(net)
+    for other in (copy.deepcopy(net), pickle.loads(pickle.dumps(net))):
+        assert other not in powerflow._CACHE
+        np.testing.assert_allclose(run_ac_pf(other).v, first.v, atol=1e-12)

@@ -71,6 +71,11 @@ OSQP_REFINE_EPS = 1e-9
 # decisively (solved, infeasible or unbounded) is repeated with refinement on, so speed
 # never costs a verdict. A caller that sets ``iterative_refinement_enable`` decides alone.
 _CLARABEL_DECISIVE = ("Solved", "PrimalInfeasible", "DualInfeasible")
+# Clarabel's KKT solver: QDLDL by default, faer from this many variables plus constraint rows
+# on. On case2869pegase's DC OPF (22,156) half of QDLDL's re-solves end 'AlmostSolved' and are
+# repeated with refinement (median 72 ms); faer's factorisation solves every one in the same 12
+# iterations (42 ms, objectives equal to 1e-8). Below it QDLDL is as fast or faster.
+CLARABEL_FAER_ABOVE = 20000
 
 
 @dataclass
@@ -449,6 +454,8 @@ class CompiledProblem:
             st.input_sparse_dropzeros = False
             st.tol_gap_abs, st.tol_gap_rel, st.tol_feas = 1e-9, 1e-9, 1e-9
             st.iterative_refinement_enable = False
+            if self.n + self.m >= CLARABEL_FAER_ABOVE:
+                st.direct_solve_method = "faer"
             for k, v in self.settings.items():
                 setattr(st, k, v)
             cones = []
