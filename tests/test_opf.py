@@ -588,3 +588,51 @@ def test_case2869pegase_re_solves_end_decisively_without_a_refined_repeat():
         opf.solve(pd_mw=pd, ac_check=False)
         out = opf.compiled.solve()
         assert out.status == "optimal" and not out.refined, (out.status, out.iterations)
+
+
+def test_a_bes_setpoint_beyond_the_power_limit_is_refused_not_solved():
+    """Issue 12: 1e9 MW came back 'optimal' at 5.087 MW above the 3 MW limit (the deviation
+    penalty wrecked the numerics); a set-point outside [-p_mw, p_mw] never reaches the solver."""
+    opf = DCOPF(load_case("case30"), bes=[BESUnit(10, 10, 3)])
+    for bad in (1e9, 3.01, -3.5):
+        with pytest.raises(NetworkError, match=r"bus 10.*outside its range \[-3, 3\] MW"):
+            opf.solve(bes_mw=[bad], ac_check=False)
+    edge = opf.solve(bes_mw=[3.0], ac_check=False)
+    assert edge.bes.p_mw[0] == pytest.approx(3.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("dt", [0.0, -1.0, float("nan"), float("inf")])
+def test_the_step_length_must_be_positive_and_finite(dt):
+    with pytest.raises(NetworkError, match="dt_h"):
+        DCOPF(load_case("case30"), bes=[BESUnit(10, 10, 3)], dt_h=dt)
+
+
+def test_an_export_beyond_generation_capacity_is_a_supply_shortfall():
+    """Checked before any network constraint is blamed (and a DC OPF has no voltage limits)."""
+    case = load_case("case30")
+    opf = DCOPF(case, boundary_bus=22, bes=[BESUnit(10, 10, 3)])
+    capacity = case.gen[:, idx.PMAX].sum() + 3.0
+    with pytest.raises(OPFInfeasibleError) as exc:
+        opf.solve(export_mw=capacity + 50.0, ac_check=False)
+    assert exc.value.family == "supply shortfall"
+    assert f"{capacity:.1f} MW" in str(exc.value) and "voltage" not in str(exc.value)
+    # below the capacity the loads are shed and the export is served
+    served = opf.solve(export_mw=capacity - 50.0, ac_check=False)
+    assert served.shed_total_mw > 0
+    assert "voltage" not in DCOPF(case)._diagnose_network()
+
+
+def test_only_solvers_that_can_solve_the_problem_are_offered():
+    from gridopt.opf.compiled import _installed_solvers, capable_solvers
+    case = load_case("case30")
+    dc, socp = DCOPF(case), SOCPOPF(case)
+    installed = set(_installed_solvers())
+    assert "OSQP" in capable_solvers(dc.problem) and "CLARABEL" in capable_solvers(socp.problem)
+    assert "OSQP" not in capable_solvers(socp.problem)
+    if "SCIPY" in installed:                 # scipy's LP solvers take no quadratic objective
+        assert "SCIPY" not in capable_solvers(dc.problem)
+        with pytest.raises(ValueError, match="SCIPY' cannot solve this problem.*OSQP"):
+            DCOPF(case, solver="SCIPY")
+    with pytest.raises(ValueError, match="OSQP' cannot solve this problem; installed solvers "
+                                         "that can: .*CLARABEL"):
+        SOCPOPF(case, solver="OSQP")

@@ -175,6 +175,8 @@ class OPFModel:
         self.case = net.case
         self.base = net.base_mva
         self.dt_h = float(dt_h)
+        if not (np.isfinite(self.dt_h) and self.dt_h > 0):
+            raise NetworkError(f"dt_h must be a positive number of hours, got {dt_h!r}")
         self.v_band = v_band
         self.dfacts = [d if isinstance(d, DFactsLine) else DFactsLine(int(d)) for d in dfacts]
         self.dfacts_pos = net.branch_positions([d.row - 1 for d in self.dfacts]) \
@@ -466,7 +468,14 @@ class OPFModel:
         self._set(self.p_shed_p, np.where(positive, pd[self.load_bus], 0.0))
         self._set(self.p_shed_q, np.where(positive, qd[self.load_bus], 0.0))
         if nbes:
-            setpoint = _vector(bes_mw, nbes, "bes_mw", np.zeros(nbes)) / self.base
+            setpoint_mw = _vector(bes_mw, nbes, "bes_mw", np.zeros(nbes))
+            for k, u in enumerate(self.bes):
+                # a set-point beyond the power limit is refused, never handed to the solver: its
+                # deviation penalty would then dwarf every other term and wreck the numerics
+                if abs(setpoint_mw[k]) > u.p_mw * (1 + 1e-9):
+                    raise NetworkError(f"BES {k} at bus {u.bus}: set-point {setpoint_mw[k]:g} MW "
+                                       f"outside its range [{-u.p_mw:g}, {u.p_mw:g}] MW")
+            setpoint = setpoint_mw / self.base
             self._bes_setpoint = setpoint
             self._set(self.p_ch_set, np.maximum(-setpoint, 0.0))
             self._set(self.p_dis_set, np.maximum(setpoint, 0.0))
@@ -556,6 +565,9 @@ class OPFModel:
             return (f"generator limits: the generators' minimum output {pmin_total * self.base:.1f}"
                     f" MW exceeds what the load, export and BES charging can absorb "
                     f"({(pd + exp + bes_charge) * self.base:.1f} MW)")
+        shortfall = self._supply_shortfall(avail, exp)
+        if shortfall is not None:
+            return shortfall
         for k, u in enumerate(self.bes):
             e = float(self._get(self.p_soc)[k]) * self.base
             lo, hi = u.soc_min * u.e_mwh, u.soc_max * u.e_mwh
@@ -565,6 +577,22 @@ class OPFModel:
                 return (f"BES energy limits: unit {k} at bus {u.bus} starts at {e:.3f} MWh and "
                         f"cannot reach [{lo:.3f}, {hi:.3f}] MWh within one step")
         return self._diagnose_network()
+
+    def _supply_shortfall(self, avail: np.ndarray, exp: float) -> str | None:
+        """The supply balance, checked before any network constraint is blamed: what cannot be
+        shed (the export and negative loads) against every generator at PMAX (the upstream ones
+        only if connected) and every BES discharging at its power limit. None if it holds."""
+        pd = self._get(self.p_pd)
+        fixed = float(np.sum(pd[self.live]) - np.sum(self._get(self.p_shed_p)))
+        supply = float(np.sum(np.minimum(self.pmax, OPF_DATA_LIMIT) * avail)) \
+            + sum(u.p_mw for u in self.bes) / self.base
+        if exp + fixed <= supply + 1e-9:
+            return None
+        base = self.base
+        what = f"an export of {exp * base:.1f} MW" if exp else "the load that cannot be shed"
+        return (f"supply shortfall: {what} needs {(exp + fixed) * base:.1f} MW with every "
+                f"load shed, above the total generation capacity of {supply * base:.1f} MW "
+                "(every available generator at PMAX, every BES discharging at its limit)")
 
     def _diagnose_network(self) -> str:
         return "network constraints (angle-difference or voltage limits)"

@@ -136,6 +136,25 @@ def _installed_solvers() -> tuple[str, ...]:
     return tuple(cp.installed_solvers())
 
 
+def capable_solvers(problem: cp.Problem) -> tuple[str, ...]:
+    """The installed cvxpy solvers that can solve ``problem`` (SCIPY cannot solve a QP, OSQP
+    and HiGHS cannot solve a second-order cone program), asked of cvxpy's solver resolution
+    without compiling; if that private API is missing, every installed solver."""
+    try:
+        from cvxpy.reductions.solvers import solving_chain as chain
+        form = chain.make_problem_form(problem, False, False)
+    except (ImportError, AttributeError, TypeError):
+        return _installed_solvers()
+    out = []
+    for name in _installed_solvers():
+        try:
+            chain._resolve_solver(name, form, False)
+        except cp.SolverError:
+            continue
+        out.append(name)
+    return tuple(out)
+
+
 def _parametric_rows(value_map: sp.csr_matrix) -> np.ndarray:
     """Rows of a ``values = map @ [params, 1]`` map that involve a parameter (not only the 1)."""
     if value_map.shape[0] == 0:
@@ -170,8 +189,11 @@ class CompiledProblem:
         self.solver = solver.upper()
         self.settings = dict(settings or {})
         if self.solver not in _installed_solvers():
-            raise ValueError(f"solver '{solver}' is not installed; installed: "
-                             f"{', '.join(_installed_solvers())}")
+            raise ValueError(f"solver '{solver}' is not installed; installed solvers that can "
+                             f"solve this problem: {', '.join(capable_solvers(problem))}")
+        if self.solver not in (able := capable_solvers(problem)):
+            raise ValueError(f"solver '{self.solver}' cannot solve this problem; installed "
+                             f"solvers that can: {', '.join(able)}")
         self.fallback_reason: str | None = None
         self.variables = problem.variables()
         self.parameters = problem.parameters()

@@ -34,6 +34,10 @@ class DCOPF(OPFModel):
 
     formulation = "dc"
 
+    def _diagnose_network(self) -> str:
+        """The DC model has no voltage magnitudes: only its angle-difference limits remain."""
+        return "network constraints (angle-difference limits)"
+
     @property
     def default_solver(self) -> str:  # type: ignore[override]
         c = self.costs
