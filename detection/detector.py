@@ -40,6 +40,9 @@ from scipy.special import expit
 
 from detection.errors import CalibrationError, MeasurementError
 
+# the shortest clean buffer a detector is calibrated on (its thresholds are quantiles of it)
+MIN_CALIBRATION_STEPS = 20
+
 PAPER_TESTS = ("magnitude", "mahalanobis", "autoencoder", "cusum")
 ALL_TESTS = PAPER_TESTS + ("chi2", "kalman")
 _LOGIT_001 = float(np.log(99.0))      # sigmoid(-4.595) = 0.01
@@ -155,9 +158,9 @@ class MultiStatDetector:
         Z = np.asarray(Z, float)
         if Z.ndim != 2 or Z.shape[1] != self.m:
             raise CalibrationError(f"calibration buffer must be (N, {self.m}), got {Z.shape}")
-        if Z.shape[0] < 20:
+        if Z.shape[0] < MIN_CALIBRATION_STEPS:
             raise CalibrationError(f"a calibration buffer of {Z.shape[0]} steps is too short "
-                                   "(>= 20; the paper uses 200-280)")
+                                   f"(>= {MIN_CALIBRATION_STEPS}; the paper uses 200-280)")
         if not np.all(np.isfinite(Z)):
             raise CalibrationError("calibration buffer contains NaN or Inf")
         for name, arr in (("chi2", J), ("kalman", nis)):

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -12,9 +14,18 @@ from gridopt import load_case
 
 
 def run(capsys, *argv):
-    code = main(list(argv))
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:            # argparse's own refusals (one line, exit 2)
+        code = exc.code
     out = capsys.readouterr()
     return code, out.out, out.err
+
+
+def brfed(*argv, **kwargs) -> subprocess.CompletedProcess:
+    """``brfed ARGV`` in a fresh interpreter (what a shell user gets: real stdout, fd 1)."""
+    return subprocess.run([sys.executable, "-m", "fedrl.cli", *argv], capture_output=True,
+                          text=True, timeout=300, **kwargs)
 
 
 def test_pf_json_contract(capsys):
@@ -176,3 +187,150 @@ def test_simulate_json_contract(capsys):
 def test_simulate_refuses_an_unwritable_plot_before_calibrating(capsys, tmp_path):
     code, _, err = run(capsys, "simulate", "--plot", str(tmp_path / "no" / "such" / "x.png"))
     assert code == 2 and "--plot" in err and "does not exist" in err
+
+
+# ---------------------------------------------------------------------------- issue 12: bad input
+@pytest.mark.parametrize("argv, words", [
+    (["opf", "case30", "--bes", "10=1e9"], "--bes 10=1e+09: the BES set-point is outside the "
+                                           "battery's range [-3, 3] MW"),
+    (["opf", "case30", "--bes", "10=-3.5", "--bes-pmax", "3"], "range [-3, 3] MW"),
+    (["opf", "case30", "--dt", "0"], "--dt must be a finite number > 0"),
+    (["opf", "case30", "--dt", "-1", "--bes", "10=1"], "--dt must be a finite number > 0"),
+    (["opf", "case30", "--soc", "1.5"], "--soc must be a fraction in [0, 1]"),
+    (["opf", "case30", "--bes-mwh", "inf"], "argument --bes-mwh: must be a finite number"),
+    (["privacy", "--sigma", "nan", "--clip", "1", "--rounds", "10"],
+     "argument --sigma: must be a finite"),
+    (["privacy", "--sigma", "inf", "--clip", "1", "--rounds", "10"],
+     "argument --sigma: must be a finite"),
+    (["pf", "case30", "--tol", "-1"], "--tol must be a finite number > 0"),
+    (["pf", "case30", "--tol", "nan"], "--tol"),
+    (["pf", "case30", "--max-iter", "0"], "--max-iter must be >= 1"),
+    (["pf", "case30", "--max-iter", "-5"], "--max-iter must be >= 1"),
+    (["opf", "case30", "--bes", "10=0.1,,15=0.2"], "--bes 10=0.1,,15=0.2: an empty item"),
+    (["opf", "case30", "--dfacts", "10=nan"], "--dfacts: '10=nan'"),
+    (["opf", "case30", "--formulation", "socp", "--solver", "OSQP"],
+     "'OSQP' cannot solve this problem; installed solvers that can: CLARABEL"),
+    (["simulate", "--warmup", "0"], "--warmup must be >= 20"),
+    (["simulate", "--warmup", "-3"], "--warmup must be >= 20"),
+    (["simulate", "--warmup", "5"], "--warmup must be >= 20"),
+    (["simulate", "--seed", "-1"], "argument --seed: a seed must be an integer >= 0"),
+    (["audit", "case30", "--seed", "-1"], "argument --seed"),
+    (["audit", "case30", "--scale", "-1"], "--scale must be >= 0"),
+])
+def test_bad_input_is_one_line_naming_the_option_and_nothing_is_written(capsys, argv, words):
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and words in err, err
+    assert out == "" and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_the_scipy_solver_is_not_offered_for_a_qp(capsys):
+    from gridopt.opf.compiled import _installed_solvers
+    if "SCIPY" not in _installed_solvers():
+        pytest.skip("SCIPY is not installed")
+    code, _, err = run(capsys, "opf", "case30", "--solver", "SCIPY")
+    assert code == 2 and "cannot solve" in err and "SCIPY" not in err.split("can:")[1]
+
+
+def test_messages_name_a_bundled_case_not_its_install_path(capsys):
+    code, _, err = run(capsys, "opf", "case30", "--bes", "99=1")
+    assert code == 2 and "case30 (bundled): bus 99 is not in the case" in err
+    assert "/" not in err
+
+
+@pytest.mark.parametrize("make", ["missing folder", "folder is a file", "path is a folder"])
+@pytest.mark.parametrize("argv, option", [
+    (["opf", "case30", "--json", "--plot"], "--plot"),
+    (["simulate", "--steps", "1", "--plot"], "--plot"),
+    (["study", "byzantine", "--seeds", "1", "--dim", "10", "--json"], "--json"),
+    (["study", "byzantine", "--seeds", "1", "--dim", "10", "--plot"], "--plot"),
+])
+def test_an_unwritable_output_path_is_refused_before_any_work(capsys, tmp_path, monkeypatch,
+                                                                argv, option, make):
+    import fedrl.studies as studies
+    if make == "missing folder":
+        path = tmp_path / "no" / "such" / "out.png"
+    elif make == "folder is a file":
+        (tmp_path / "afile").write_text("x")
+        path = tmp_path / "afile" / "out.png"
+    else:
+        path = tmp_path
+    monkeypatch.setattr(studies, "byzantine_study", lambda **kw: pytest.fail("ran"))
+    code, out, err = run(capsys, *argv, str(path))
+    assert code == 2 and option in err and out == "" and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["afile"] if make == "folder is a "
+                                                           "file" else [])
+
+
+def test_an_export_beyond_generation_capacity_is_diagnosed_as_a_supply_shortfall(capsys):
+    code, out, _ = run(capsys, "opf", "case30", "--export", "22=1000", "--json")
+    data = json.loads(out)
+    assert code == 3 and data["family"] == "supply shortfall"
+    assert "network constraints" not in data["error"]
+
+
+def test_a_solver_banner_never_reaches_stdout_under_json():
+    from gridopt.opf.compiled import _installed_solvers
+    if "HIGHS" not in _installed_solvers():
+        pytest.skip("HiGHS is not installed")
+    proc = brfed("opf", "case30", "--solver", "HIGHS", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["solver"] == "HIGHS"      # stdout is the JSON object alone
+
+
+def test_a_closed_pipe_ends_the_command_quietly():
+    """``brfed pf case118 | head -1``: the reader leaves early; no traceback, exit 141."""
+    proc = subprocess.Popen([sys.executable, "-m", "fedrl.cli", "pf", "case118"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 141 and err == b""
+
+
+def test_ctrl_c_exits_130_with_one_line(capsys, monkeypatch):
+    from fedrl.cli import grid
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(grid, "cmd_pf", interrupted)
+    code, out, err = run(capsys, "pf", "case30")
+    assert code == 130 and err == "brfed pf: interrupted\n" and out == ""
+
+
+def test_warnings_are_one_line_without_source_lines():
+    script = ("import sys, warnings\n"
+              "from fedrl.cli import grid, main\n"
+              "def warn(args):\n"
+              "    warnings.warn('the layout check failed\\nsecond line', RuntimeWarning)\n"
+              "    return 0\n"
+              "grid.cmd_pf = warn\n"
+              "sys.exit(main(['pf', 'case30']))\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0
+    assert proc.stderr == "brfed pf: warning: the layout check failed\n"
+
+
+def test_version(capsys):
+    from importlib.metadata import version
+    code, out, _ = run(capsys, "--version")
+    assert code == 0 and out == f"brfed {version('brfedmappo')}\n"
+
+
+def test_help_and_the_cli_import_no_numerical_library():
+    """``brfed --help`` must stay fast: building the parser imports neither cvxpy, numba nor
+    torch (nor the grid core), and a power flow does not load cvxpy."""
+    script = ("import sys\n"
+              "import fedrl.cli\n"
+              "try:\n"
+              "    fedrl.cli.main(['--help'])\n"
+              "except SystemExit:\n"
+              "    pass\n"
+              "heavy = ('cvxpy', 'numba', 'torch', 'gridopt', 'detection', 'scipy')\n"
+              "print(sorted(m for m in heavy if m in sys.modules))\n"
+              "from gridopt import run_ac_pf\n"
+              "print('cvxpy' in sys.modules, 'torch' in sys.modules)\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    assert lines[-2:] == ["[]", "False False"], proc.stdout

@@ -340,3 +340,12 @@ def test_an_ac_check_that_raises_is_a_flagged_fallback(env30, monkeypatch):
     i = info["mg_3"]
     assert i["ac_fallback"] and i["reward_terms"]["failure"] == -env30.config.reward.w_fail
     assert np.isfinite(rew["mg_3"]) and not info["mg_1"]["ac_fallback"]
+
+
+@pytest.mark.parametrize("steps", [0, -5, 19])
+def test_a_warm_up_shorter_than_a_calibration_buffer_is_refused(steps):
+    """``warmup_steps=0`` used to mean the preset's 200 silently."""
+    from fedrl.env.config import EnvConfig
+    with pytest.raises(ValueError, match="warmup_steps must be an integer >= 20"):
+        EnvConfig(warmup_steps=steps)
+    assert EnvConfig(warmup_steps=20).warmup_steps == 20

@@ -14,41 +14,115 @@ pay for torch. This is the only package that parses arguments or prints.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
-from fedrl.cli.common import EXIT_INPUT, EXIT_INTERRUPTED, InputError
+from fedrl.cli.common import EXIT_INPUT, EXIT_INTERRUPTED, InputError, Parser
+
+# a write to a closed pipe (``brfed pf case118 | head -1``): 128 + SIGPIPE, as a C tool's
+EXIT_BROKEN_PIPE = 141
+
+
+class _Version(argparse.Action):
+    """``--version``: the installed distribution's version, looked up only when asked."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS,
+                 default: str = argparse.SUPPRESS, help: str | None = None) -> None:
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0,
+                         help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        from importlib.metadata import PackageNotFoundError, version
+        try:
+            text = version("brfedmappo")
+        except PackageNotFoundError:
+            text = "unknown (not installed)"
+        print(f"brfed {text}")
+        parser.exit()
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``brfed`` parser; building it imports no numerical library (``--help`` is fast)."""
     from fedrl.cli import audit, federation, grid, simulate, study, train
 
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="brfed",
         description="BR-FedMAPPO toolkit: power flow, OPF with moving-target defence, "
                     "FDI detection audits and federated MAPPO training for cyber-secure "
                     "interconnected microgrids.",
         epilog="CASE is a bundled case (case30, case118) or a path to a MATPOWER .m file. "
                "Run 'brfed COMMAND --help' for each command's options.")
+    p.add_argument("--version", action=_Version, help="print the version and exit")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in (grid, audit, simulate, train, federation, study):
         module.add_parsers(sub)
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    from gridopt.errors import GridoptError
+@contextlib.contextmanager
+def _one_line_warnings(command: str) -> Iterator[None]:
+    """Warnings as one line each, ``brfed CMD: warning: ...``, without Python's source line
+    and file path (they are about the input, not about our code); restored afterwards."""
+    import warnings
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        text = str(message).strip()
+        text = text.splitlines()[0] if text else category.__name__
+        print(f"{command}: warning: {text}", file=sys.stderr if file is None else file)
+    saved = warnings.showwarning
+    warnings.showwarning = show
     try:
-        return args.func(args)
-    except (InputError, GridoptError, ValueError) as exc:
-        print(f"brfed {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_INPUT
+        yield
+    finally:
+        warnings.showwarning = saved
+
+
+def _reported(exc: Exception) -> bool:
+    """Is ``exc`` one of the typed errors whose message is for the user (bad input, a case or
+    network that cannot be used)? The libraries' error modules are looked up only if loaded:
+    an error of theirs implies they are, and ``--help`` or ``pf`` must not import them."""
+    kinds: list[type] = [InputError, ValueError]
+    for module, name in (("gridopt.errors", "GridoptError"),
+                         ("detection.errors", "DetectionError")):
+        loaded = sys.modules.get(module)
+        if loaded is not None:
+            kinds.append(getattr(loaded, name))
+    return isinstance(exc, tuple(kinds))
+
+
+def _quiet_broken_pipe() -> int:
+    """The reader went away: say nothing more. stdout is pointed at /dev/null so that the
+    interpreter's final flush does not raise (and print) again."""
+    import os
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return EXIT_BROKEN_PIPE
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv`` and run the command; returns the exit code (see the module docstring)."""
+    command = "brfed"
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = f"brfed {args.command}"
+        try:
+            with _one_line_warnings(command):
+                return args.func(args)
+        except Exception as exc:
+            if not _reported(exc):
+                raise
+            print(f"{command}: error: {exc}", file=sys.stderr)
+            return EXIT_INPUT
     except KeyboardInterrupt:
-        print(f"brfed {args.command}: interrupted", file=sys.stderr)
+        print(f"{command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        return _quiet_broken_pipe()
 
 
 if __name__ == "__main__":

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from fedrl.cli.common import EXIT_OK, InputError, emit, load, pairs
+from fedrl.cli.common import (
+    EXIT_OK,
+    InputError,
+    emit,
+    finite_float,
+    load,
+    pairs,
+    seed,
+)
 
 
 # ---------------------------------------------------------------------------- audit
@@ -26,6 +34,8 @@ def cmd_audit(args: argparse.Namespace) -> int:
         raise InputError(f"--alpha must be in (0, 1), got {args.alpha}")
     if args.trials < 1:
         raise InputError("--trials must be >= 1")
+    if args.scale < 0:
+        raise InputError(f"--scale must be >= 0 (a standard deviation), got {args.scale:g}")
     if args.sigma is not None and args.sigma <= 0:
         raise InputError("--sigma must be positive")
     if args.accuracy is not None and not args.accuracy > 0:
@@ -93,22 +103,22 @@ def add_parsers(sub) -> None:
                     help="the configuration the attacker builds on (default base)")
     au.add_argument("--model", choices=("dc", "ac"), default="dc",
                     help="dc: z = H theta (default); ac: z = h(x), Gauss-Newton WLS")
-    au.add_argument("--alpha", type=float, default=0.01, help="test size (0.01)")
+    au.add_argument("--alpha", type=finite_float, default=0.01, help="test size (0.01)")
     au.add_argument("--trials", type=int, default=2000, help="Monte Carlo trials (2000)")
-    au.add_argument("--seed", type=int, default=0, help="random seed (0)")
-    au.add_argument("--sigma", type=float, default=None,
+    au.add_argument("--seed", type=seed, default=0, help="random seed (0)")
+    au.add_argument("--sigma", type=finite_float, default=None,
                     help="measurement standard deviation, p.u., every channel (DC default 0.01; "
                          "AC default per kind: 0.01 injections, 0.008 flows, 0.004 |V|)")
-    au.add_argument("--scale", type=float, default=0.02,
+    au.add_argument("--scale", type=finite_float, default=0.02,
                     help="stealthy attack: std of the angle shift per bus, radians (0.02)")
-    au.add_argument("--rho", type=float, default=0.1,
+    au.add_argument("--rho", type=finite_float, default=0.1,
                     help="sparse attack: fraction of channels attacked (0.1)")
-    au.add_argument("--tau", type=float, default=0.1,
+    au.add_argument("--tau", type=finite_float, default=0.1,
                     help="load attack: believed-load change as a fraction of the load, "
                          "negative for lighter (0.1)")
     au.add_argument("--tie", metavar="BUS=MW",
                     help="load attack: also fake MW more export at this boundary bus")
-    au.add_argument("--accuracy", type=float, default=None,
+    au.add_argument("--accuracy", type=finite_float, default=None,
                     help="DC meters accurate to this fraction of their nominal reading (at "
                          "least 0.002 p.u.), as the environment's (0.01 there); instead of "
                          "--sigma")

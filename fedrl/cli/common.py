@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import json
 import math
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import NoReturn
 
 EXIT_OK, EXIT_INPUT, EXIT_FAILED, EXIT_INTERRUPTED = 0, 2, 3, 130
 
@@ -16,15 +20,50 @@ class InputError(Exception):
 
 
 # ---------------------------------------------------------------------------- parsing helpers
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line naming the option (exit code 2), with a
+    pointer to the command's help instead of the usage block."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_INPUT, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def finite_float(text: str) -> float:
+    """An option's number: NaN and infinities are refused (argparse names the option)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
+def seed(text: str) -> int:
+    """A random seed: an integer >= 0 (what numpy's generators take)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a seed must be an integer >= 0, got {value}")
+    return value
+
+
 def pairs(text: str | None, what: str, key_type: type = int) -> dict:
-    """Parse ``K=V,K=V`` into a dict (``K`` as ``key_type``, ``V`` float)."""
+    """Parse ``K=V,K=V`` into a dict (``K`` as ``key_type``, ``V`` a finite float).
+
+    An empty item (``10=0.1,,15=0.2``), a repeated key or a non-finite value is refused with
+    the option's name rather than ignored."""
     out: dict = {}
-    if not text:
+    if text is None:
         return out
+    if not text.strip():
+        raise InputError(f"{what}: empty; give KEY=VALUE pairs separated by commas")
     for item in text.split(","):
         item = item.strip()
         if not item:
-            continue
+            raise InputError(f"{what} {text}: an empty item between commas")
         if "=" not in item:
             raise InputError(f"{what}: '{item}' is not of the form KEY=VALUE")
         k, v = item.split("=", 1)
@@ -33,10 +72,24 @@ def pairs(text: str | None, what: str, key_type: type = int) -> dict:
         except ValueError:
             raise InputError(f"{what}: '{item}' needs a {key_type.__name__} key and a "
                              "number") from None
+        if not math.isfinite(val):
+            raise InputError(f"{what}: '{item}': the value must be a finite number")
         if key in out:
             raise InputError(f"{what}: {key} given twice")
         out[key] = val
     return out
+
+
+def require_positive(value: float, option: str, unit: str = "") -> None:
+    """Refuse a value that is not a finite number > 0, naming the option."""
+    if not (math.isfinite(value) and value > 0):
+        raise InputError(f"{option} must be a finite number > 0{unit}, got {value:g}")
+
+
+def require_at_least(value: int, option: str, low: int) -> None:
+    """Refuse an integer below ``low``, naming the option."""
+    if value < low:
+        raise InputError(f"{option} must be >= {low}, got {value}")
 
 
 def load(case: str):
@@ -61,15 +114,42 @@ def emit(obj: dict) -> None:
 
 
 def check_writable(path: str, option: str) -> None:
-    """Fail before a long run, not after it, when an output file cannot be written."""
+    """Fail before a long run, not after it, when an output file cannot be written: the file
+    is opened for appending (and removed again if it did not exist), which also tells a
+    read-only folder when running as root, where ``os.access`` says yes to everything."""
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise InputError(f"{option} {path}: the folder {parent} does not exist")
     if p.is_dir():
         raise InputError(f"{option} {path} is a folder, not a file")
-    if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
-        raise InputError(f"{option} {path}: not writable")
+    existed = p.exists()
+    try:
+        with open(p, "a"):
+            pass
+    except OSError as exc:
+        raise InputError(f"{option} {path}: not writable ({exc.strerror})") from None
+    if not existed:
+        p.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def solver_output_to_stderr() -> Iterator[None]:
+    """Send whatever is written to file descriptor 1 meanwhile (a solver library's banner,
+    printed from C: HiGHS's) to stderr, so stdout carries only the command's own output."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:             # no file descriptor 1 (an embedded interpreter): nothing to do
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def calibrate_with_progress(env, quiet: bool) -> None:

@@ -6,15 +6,24 @@ import argparse
 import json
 from pathlib import Path
 
-from fedrl.cli.common import EXIT_OK, InputError, emit, json_safe
+from fedrl.cli.common import (
+    EXIT_OK,
+    InputError,
+    check_writable,
+    emit,
+    finite_float,
+    json_safe,
+    require_positive,
+    seed,
+)
 
 
 # ---------------------------------------------------------------------------- privacy
 def cmd_privacy(args: argparse.Namespace) -> int:
     from fedrl.federation.privacy import cumulative_epsilon
 
-    if args.sigma <= 0 or args.clip <= 0:
-        raise InputError("--sigma and --clip must be positive")
+    require_positive(args.sigma, "--sigma")
+    require_positive(args.clip, "--clip")
     if args.rounds < 1:
         raise InputError("--rounds must be >= 1")
     if not 0 < args.delta < 1:
@@ -40,12 +49,16 @@ def cmd_privacy(args: argparse.Namespace) -> int:
 def cmd_study(args: argparse.Namespace) -> int:
     from fedrl.studies import byzantine_study, plot_byzantine
 
+    plot = args.plot or (str(Path(args.json).with_suffix(".png")) if args.json else None)
+    if args.json:
+        check_writable(args.json, "--json")
+    if plot:
+        check_writable(plot, "--plot" if args.plot else "--json (its .png beside it)")
     try:
         out = byzantine_study(dim=args.dim, clients=args.clients, byzantine=args.byzantine,
                               seeds=args.seeds, spread=args.spread, seed=args.seed)
     except ValueError as exc:
         raise InputError(str(exc)) from None
-    plot = args.plot or (str(Path(args.json).with_suffix(".png")) if args.json else None)
     if plot:
         out["plot"] = str(plot_byzantine(out, plot))
     if args.json:
@@ -74,11 +87,11 @@ def add_parsers(sub) -> None:
                     "encoder update to L2 norm C and adds N(0, sigma^2 I) (eq:dp_clip), all "
                     "clients taking part every round: Opacus' Renyi-DP accountant with noise "
                     "multiplier sigma / C and sample rate 1.")
-    pr.add_argument("--sigma", type=float, required=True,
+    pr.add_argument("--sigma", type=finite_float, required=True,
                     help="absolute noise standard deviation of eq:dp_clip")
-    pr.add_argument("--clip", type=float, required=True, help="clipping norm C")
+    pr.add_argument("--clip", type=finite_float, required=True, help="clipping norm C")
     pr.add_argument("--rounds", type=int, required=True, help="federation rounds R")
-    pr.add_argument("--delta", type=float, default=1e-5, help="target delta (1e-5)")
+    pr.add_argument("--delta", type=finite_float, default=1e-5, help="target delta (1e-5)")
     pr.add_argument("--json", action="store_true", help="print one JSON object")
     pr.set_defaults(func=cmd_privacy)
 
@@ -89,9 +102,9 @@ def add_synthetic_byzantine_options(bz: argparse.ArgumentParser) -> None:
     bz.add_argument("--dim", type=int, default=1000, help="update dimension (1000)")
     bz.add_argument("--clients", type=int, default=4, help="clients M (4)")
     bz.add_argument("--byzantine", type=int, default=1, help="Byzantine clients (1)")
-    bz.add_argument("--spread", type=float, default=0.3,
+    bz.add_argument("--spread", type=finite_float, default=0.3,
                     help="honest noise norm relative to the mean update norm (0.3)")
-    bz.add_argument("--seed", type=int, default=0)
+    bz.add_argument("--seed", type=seed, default=0)
     bz.add_argument("--json", metavar="PATH", help="write the results to this JSON file")
     bz.add_argument("--plot", metavar="PNG",
                     help="bar chart (default: beside --json, with a .png suffix)")

@@ -5,13 +5,27 @@ from __future__ import annotations
 import argparse
 import sys
 
-from fedrl.cli.common import EXIT_FAILED, EXIT_OK, InputError, emit, load, pairs
+from fedrl.cli.common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    InputError,
+    check_writable,
+    emit,
+    finite_float,
+    load,
+    pairs,
+    require_at_least,
+    require_positive,
+    solver_output_to_stderr,
+)
 
 
 # ---------------------------------------------------------------------------- pf
 def cmd_pf(args: argparse.Namespace) -> int:
     from gridopt import run_ac_pf
 
+    require_positive(args.tol, "--tol", " (p.u.)")
+    require_at_least(args.max_iter, "--max-iter", 1)
     case = load(args.case)
     res = run_ac_pf(case, enforce_q_limits=args.enforce_q_limits, tol=args.tol,
                     max_iter=args.max_iter)
@@ -41,7 +55,6 @@ def cmd_opf(args: argparse.Namespace) -> int:
     from gridopt.errors import OPFError
     from gridopt.opf import FORMULATIONS
 
-    case = load(args.case)
     dfacts = pairs(args.dfacts, "--dfacts")
     bes_set = pairs(args.bes, "--bes")
     export = pairs(args.export, "--export")
@@ -50,17 +63,34 @@ def cmd_opf(args: argparse.Namespace) -> int:
     for row, dx in dfacts.items():
         if dx <= -1.0:
             raise InputError(f"--dfacts {row}={dx}: the reactance change must be > -1 (x > 0)")
+    require_positive(args.dt, "--dt", " (hours)")
+    require_positive(args.bes_mwh, "--bes-mwh", " (MWh)")
+    require_positive(args.bes_pmax, "--bes-pmax", " (MW)")
+    if not 0.0 <= args.soc <= 1.0:
+        raise InputError(f"--soc must be a fraction in [0, 1], got {args.soc:g}")
+    for bus, mw in bes_set.items():
+        # refused rather than clipped: a set-point is the experiment's input, and a silently
+        # different one would answer another question
+        if abs(mw) > args.bes_pmax:
+            raise InputError(f"--bes {bus}={mw:g}: the BES set-point is outside the battery's "
+                             f"range [{-args.bes_pmax:g}, {args.bes_pmax:g}] MW (--bes-pmax)")
+    if args.plot:
+        check_writable(args.plot, "--plot")
+    case = load(args.case)
     devices = [DFactsLine(row, dx_min=min(dx, 0.0), dx_max=max(dx, 0.0))
                for row, dx in dfacts.items()]
     units = [BESUnit(int(bus), e_mwh=args.bes_mwh, p_mw=args.bes_pmax) for bus in bes_set]
     boundary, export_mw = (next(iter(export.items())) if export else (None, 0.0))
     cls = FORMULATIONS[args.formulation]
-    opf = cls(case, dfacts=devices, bes=units, boundary_bus=boundary, solver=args.solver,
-              dt_h=args.dt)
     soc = [args.soc * u.e_mwh for u in units]
+    with solver_output_to_stderr():             # a solver's banner never reaches stdout
+        opf = cls(case, dfacts=devices, bes=units, boundary_bus=boundary, solver=args.solver,
+                  dt_h=args.dt)
     try:
-        res = opf.solve(dx=list(dfacts.values()) or None, bes_mw=list(bes_set.values()) or None,
-                        soc_mwh=soc or None, export_mw=export_mw, islanded=args.islanded)
+        with solver_output_to_stderr():
+            res = opf.solve(dx=list(dfacts.values()) or None,
+                            bes_mw=list(bes_set.values()) or None, soc_mwh=soc or None,
+                            export_mw=export_mw, islanded=args.islanded)
     except OPFError as exc:
         if args.json:
             emit({"case": case.name, "status": getattr(exc, "status", "error"),
@@ -125,7 +155,7 @@ def add_parsers(sub) -> None:
     pf.add_argument("--json", action="store_true", help="print one JSON object")
     pf.add_argument("--enforce-q-limits", action="store_true",
                     help="convert generators that hit a Q limit to PQ and re-solve")
-    pf.add_argument("--tol", type=float, default=1e-8, help="max mismatch, p.u. (1e-8)")
+    pf.add_argument("--tol", type=finite_float, default=1e-8, help="max mismatch, p.u. (1e-8)")
     pf.add_argument("--max-iter", type=int, default=10, help="Newton iterations (10)")
     pf.set_defaults(func=cmd_pf)
 
@@ -146,11 +176,12 @@ def add_parsers(sub) -> None:
                          "as a fraction of x0 (x = x0 (1 + DX))")
     op.add_argument("--bes", metavar="BUS=MW,...",
                     help="BES units at these buses with set-points in MW (+ discharge)")
-    op.add_argument("--bes-mwh", type=float, default=10.0, help="BES energy rating, MWh (10)")
-    op.add_argument("--bes-pmax", type=float, default=3.0, help="BES power limit, MW (3)")
-    op.add_argument("--soc", type=float, default=0.5,
+    op.add_argument("--bes-mwh", type=finite_float, default=10.0,
+                    help="BES energy rating, MWh (10)")
+    op.add_argument("--bes-pmax", type=finite_float, default=3.0, help="BES power limit, MW (3)")
+    op.add_argument("--soc", type=finite_float, default=0.5,
                     help="BES state of charge at the start, fraction of rating (0.5)")
-    op.add_argument("--dt", type=float, default=0.5, help="step length in hours (0.5)")
+    op.add_argument("--dt", type=finite_float, default=0.5, help="step length in hours (0.5)")
     op.add_argument("--export", metavar="BUS=MW",
                     help="net export at the boundary bus, MW (a load there; negative imports)")
     op.add_argument("--islanded", action="store_true",

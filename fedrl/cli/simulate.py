@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from fedrl.cli.common import EXIT_OK, InputError, calibrate_with_progress, check_writable, emit
+from fedrl.cli.common import (
+    EXIT_OK,
+    InputError,
+    calibrate_with_progress,
+    check_writable,
+    emit,
+    seed,
+)
 
 # fedrl.env.policies.POLICIES, spelt out so that --help does not import the environment (a
 # test checks that the two agree)
@@ -14,16 +21,22 @@ POLICIES = ("zero", "max_mtd", "random", "eta_rule", "oracle_island", "oracle_is
 
 # ---------------------------------------------------------------------------- simulate
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from fedrl.env import make_env
-    from fedrl.env.policies import make_policy, summarize
+    from detection.detector import MIN_CALIBRATION_STEPS
 
     if args.steps < 1:
         raise InputError("--steps must be >= 1")
     overrides = {}
     if args.warmup is not None:
+        # checked before the warm-up runs, not by the calibration after it
+        if args.warmup < MIN_CALIBRATION_STEPS:
+            raise InputError(f"--warmup must be >= {MIN_CALIBRATION_STEPS} steps (the "
+                             f"detectors' shortest calibration buffer), got {args.warmup}")
         overrides["warmup_steps"] = args.warmup
     if args.plot:
         check_writable(args.plot, "--plot")
+    from fedrl.env import make_env
+    from fedrl.env.policies import make_policy, summarize
+
     env = make_env(args.preset, seed=args.seed, **overrides)
     calibrate_with_progress(env, quiet=args.json)
     obs, _ = env.reset(seed=args.seed)
@@ -101,7 +114,7 @@ def add_parsers(sub) -> None:
     si.add_argument("--preset", choices=("ieee30", "ieee118"), default="ieee30")
     si.add_argument("--steps", type=int, default=96, help="steps to run (96 = two days)")
     si.add_argument("--policy", choices=POLICIES, default="zero")
-    si.add_argument("--seed", type=int, default=0)
+    si.add_argument("--seed", type=seed, default=0)
     si.add_argument("--warmup", type=int, default=None,
                     help="detector calibration steps (default: the preset's, 200 / 280)")
     si.add_argument("--plot", metavar="PNG",

@@ -8,7 +8,7 @@ import json
 import os
 import sys
 
-from fedrl.cli.common import EXIT_INTERRUPTED, EXIT_OK, InputError, json_safe
+from fedrl.cli.common import EXIT_INTERRUPTED, EXIT_OK, InputError, check_writable, json_safe
 
 HELP = {
     "fl-vs-local": "tab:flnofl_real and fig:detrate_quality: FL against Non-FL, cross-MG "
@@ -59,6 +59,8 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
             return cmd_study(args)
         args.seeds = 3 if args.seeds is None else args.seeds
     s = _settings(args)
+    if args.study == "byzantine" and args.json:
+        check_writable(args.json, "--json")          # before the training runs, not after
     root = args.root
     try:
         os.makedirs(root, exist_ok=True)

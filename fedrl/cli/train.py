@@ -15,7 +15,9 @@ from fedrl.cli.common import (
     calibrate_with_progress,
     check_writable,
     emit,
+    finite_float,
     json_safe,
+    seed,
 )
 
 # the options that make a run (None: the configuration's default, or the resumed run's)
@@ -262,7 +264,7 @@ def add_parsers(sub) -> None:
     tr.add_argument("--aggregator", default=None,
                     choices=("fedavg", "median", "trimmed_mean", "krum", "reward_weighted"),
                     help="the server's rule (reward_weighted)")
-    tr.add_argument("--beta", type=float, default=None,
+    tr.add_argument("--beta", type=finite_float, default=None,
                     help="trim ratio of trimmed_mean and reward_weighted (0.25)")
     tr.add_argument("--byzantine", type=int, default=None,
                     help="Byzantine clients, the last MGs (0)")
@@ -272,18 +274,18 @@ def add_parsers(sub) -> None:
                     help="their attack (scaled; sign is sign_flip)")
     tr.add_argument("--byz-start", type=int, default=None, dest="byz_start",
                     help="the first round they attack in (0)")
-    tr.add_argument("--dp-sigma", type=float, default=None, dest="dp_sigma",
+    tr.add_argument("--dp-sigma", type=finite_float, default=None, dest="dp_sigma",
                     help="DP noise std of eq:dp_clip on every upload (0: off; the paper's "
                          "0.01)")
-    tr.add_argument("--dp-clip", type=float, default=None, dest="dp_clip",
+    tr.add_argument("--dp-clip", type=finite_float, default=None, dest="dp_clip",
                     help="DP clipping norm C (0.5)")
-    tr.add_argument("--dp-delta", type=float, default=None, dest="dp_delta",
+    tr.add_argument("--dp-delta", type=finite_float, default=None, dest="dp_delta",
                     help="delta of the reported epsilon (1e-5)")
     tr.add_argument("--critic", choices=("private", "central"), default=None,
                     help="private: each MG's critic reads its own embedding (the paper's, "
                          "default); central: MAPPO's centralised critic over every MG's "
                          "observation (not structurally private)")
-    tr.add_argument("--seed", type=int, default=None, help="the run's seed (0)")
+    tr.add_argument("--seed", type=seed, default=None, help="the run's seed (0)")
     tr.add_argument("--envs", type=int, default=None,
                     help="environment copies stepped in parallel worker processes (default: 2 "
                          "when the machine has 2 cores or more and --episodes is even, else 1); "
@@ -314,7 +316,7 @@ def add_parsers(sub) -> None:
                     "shed energy and islanding statistics.")
     ev.add_argument("run", metavar="RUN", help="a run folder written by brfed train")
     ev.add_argument("--episodes", type=int, default=10, help="held-out episodes (10)")
-    ev.add_argument("--seed", type=int, default=None,
+    ev.add_argument("--seed", type=seed, default=None,
                     help="the first held-out episode seed (default 1000003, never used in "
                          "training)")
     ev.add_argument("--plot", metavar="PNG", help="bar charts of the policies side by side")

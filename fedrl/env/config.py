@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from detection import DetectorConfig, Knowledge
+from detection.detector import MIN_CALIBRATION_STEPS
 
 
 @dataclass
@@ -134,6 +135,10 @@ class EnvConfig:
             raise ValueError("imbalance_price_ratio must be >= 0")
         if self.sigma is not None and not self.sigma > 0:
             raise ValueError("sigma must be positive")
+        if self.warmup_steps is not None and not (
+                isinstance(self.warmup_steps, int) and self.warmup_steps >= MIN_CALIBRATION_STEPS):
+            raise ValueError(f"warmup_steps must be an integer >= {MIN_CALIBRATION_STEPS} (the "
+                             f"detectors' shortest calibration buffer), got {self.warmup_steps!r}")
         if self.tie_attack is not None:
             self.tie_attack = tuple(self.tie_attack)
         self.sparse_magnitude = tuple(self.sparse_magnitude)

@@ -27,7 +27,9 @@ def load_case(name_or_path: str | Path) -> Case:
     """A bundled case by name (``case30``, ``case118``) or any MATPOWER ``.m`` file by path."""
     text = str(name_or_path)
     if text in BUNDLED:
-        return read_matpower(bundled_path(text))
+        case = read_matpower(bundled_path(text))
+        case.source = f"{text} (bundled)"       # messages name the case, not the install path
+        return case
     path = Path(text)
     if not path.exists():
         hint = f"; bundled cases: {', '.join(BUNDLED)}" if path.suffix != ".m" else ""
