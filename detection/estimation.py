@@ -61,10 +61,29 @@ def chi2_test(estimate: Estimate, alpha: float = 0.01) -> tuple[bool, float]:
 
 
 def _unobservable(meter: Meter, Hw: np.ndarray, n_state_cols: np.ndarray) -> UnobservableError:
-    """Name the buses in the null space of the weighted Jacobian."""
-    _, s, vt = np.linalg.svd(Hw, full_matrices=True)
+    """Name the buses in the null space of the weighted Jacobian; if it has none (full rank,
+    but the factorisation failed), say that the gain matrix is numerically singular."""
+    try:
+        _, s, vt = np.linalg.svd(Hw, full_matrices=True)
+    except np.linalg.LinAlgError:
+        s = vt = None
+    if s is None or not np.all(np.isfinite(Hw)):
+        return UnobservableError("the measurement Jacobian cannot be analysed (its entries "
+                                 "overflow or are not finite): the reactances or measurement "
+                                 "weights are out of range", buses=[])
     tol = max(Hw.shape) * np.finfo(float).eps * (s[0] if s.size else 1.0)
     rank = int(np.sum(s > tol))
+    with np.errstate(over="ignore"):
+        gain_overflows = s.size > 0 and not np.isfinite(s[0] ** 2)
+    if gain_overflows:
+        return UnobservableError("the gain matrix overflows: the measurement weights 1/sigma^2 "
+                                 "are too large (a tiny sigma)", buses=[])
+    if rank == Hw.shape[1]:
+        cond = float(s[0] / s[-1]) if s.size and s[-1] > 0 else float("inf")
+        return UnobservableError(
+            f"the gain matrix is numerically singular (condition number of the weighted "
+            f"Jacobian {cond:.1e}): reactances or measurement weights that span too many "
+            "orders of magnitude (a D-FACTS change near -1, a tiny sigma)", buses=[])
     null = vt[rank:]
     involved = np.flatnonzero(np.abs(null).max(axis=0) > 1e-8) if null.size else np.zeros(0, int)
     buses_idx = n_state_cols[involved]          # state column -> bus index

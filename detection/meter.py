@@ -67,6 +67,12 @@ class Meter:
             out = np.broadcast_to(np.asarray(sigma, float), (self.m,)).copy()
         if out.shape != (self.m,) or not np.all(np.isfinite(out)) or np.any(out <= 0):
             raise ValueError("sigma must be positive and finite for every channel")
+        with np.errstate(over="ignore", under="ignore", divide="ignore"):
+            weights = 1.0 / out ** 2
+        if not np.all(np.isfinite(weights) & (weights > 0)):
+            raise ValueError(f"sigma {float(out.min()):g} .. {float(out.max()):g}: the weights "
+                             "1/sigma^2 overflow or vanish (sigma must be in about 1e-150 .. "
+                             "1e150 p.u.)")
         return out
 
     @property

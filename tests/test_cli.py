@@ -206,6 +206,9 @@ def test_simulate_refuses_an_unwritable_plot_before_calibrating(capsys, tmp_path
     (["pf", "case30", "--tol", "nan"], "--tol"),
     (["pf", "case30", "--max-iter", "0"], "--max-iter must be >= 1"),
     (["pf", "case30", "--max-iter", "-5"], "--max-iter must be >= 1"),
+    (["pf", "case30", "--max-iter", str(10 ** 20)], "--max-iter must be <= 1000000"),
+    (["privacy", "--sigma", "1e-300", "--clip", "1", "--rounds", "1"],
+     "--sigma 1e-300 / --clip 1: the noise multiplier"),
     (["opf", "case30", "--bes", "10=0.1,,15=0.2"], "--bes 10=0.1,,15=0.2: an empty item"),
     (["opf", "case30", "--dfacts", "10=nan"], "--dfacts: '10=nan'"),
     (["opf", "case30", "--formulation", "socp", "--solver", "OSQP"],
@@ -216,6 +219,9 @@ def test_simulate_refuses_an_unwritable_plot_before_calibrating(capsys, tmp_path
     (["simulate", "--seed", "-1"], "argument --seed: a seed must be an integer >= 0"),
     (["audit", "case30", "--seed", "-1"], "argument --seed"),
     (["audit", "case30", "--scale", "-1"], "--scale must be >= 0"),
+    # a full-rank gain matrix that cannot be factorised: not "buses  are not determined"
+    (["audit", "case30", "--dfacts", "10=-0.9999999999"], "numerically singular"),
+    (["audit", "case30", "--sigma", "1e-300"], "the weights 1/sigma^2 overflow"),
 ])
 def test_bad_input_is_one_line_naming_the_option_and_nothing_is_written(capsys, argv, words):
     code, out, err = run(capsys, *argv)

@@ -28,7 +28,12 @@ def cmd_privacy(args: argparse.Namespace) -> int:
         raise InputError("--rounds must be >= 1")
     if not 0 < args.delta < 1:
         raise InputError("--delta must be in (0, 1)")
-    eps, edge = cumulative_epsilon(args.sigma, args.clip, args.rounds, args.delta)
+    try:
+        eps, edge = cumulative_epsilon(args.sigma, args.clip, args.rounds, args.delta)
+    except (ZeroDivisionError, OverflowError):
+        raise InputError(f"--sigma {args.sigma:g} / --clip {args.clip:g}: the noise multiplier "
+                         f"{args.sigma / args.clip:g} is outside the range the RDP accountant "
+                         "can evaluate") from None
     out = {"epsilon": eps, "delta": args.delta, "sigma": args.sigma, "clip": args.clip,
            "noise_multiplier": args.sigma / args.clip, "rounds": args.rounds,
            "sample_rate": 1.0, "accountant": "opacus.accountants.RDPAccountant",

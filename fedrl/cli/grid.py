@@ -19,6 +19,9 @@ from fedrl.cli.common import (
     solver_output_to_stderr,
 )
 
+# Newton converges in a handful of iterations or not at all; a larger bound only overflows
+MAX_NEWTON_ITERATIONS = 1_000_000
+
 
 # ---------------------------------------------------------------------------- pf
 def cmd_pf(args: argparse.Namespace) -> int:
@@ -26,6 +29,8 @@ def cmd_pf(args: argparse.Namespace) -> int:
 
     require_positive(args.tol, "--tol", " (p.u.)")
     require_at_least(args.max_iter, "--max-iter", 1)
+    if args.max_iter > MAX_NEWTON_ITERATIONS:       # the compiled loop counts in 64 bits
+        raise InputError(f"--max-iter must be <= {MAX_NEWTON_ITERATIONS}, got {args.max_iter}")
     case = load(args.case)
     res = run_ac_pf(case, enforce_q_limits=args.enforce_q_limits, tol=args.tol,
                     max_iter=args.max_iter)
