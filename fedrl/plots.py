@@ -36,13 +36,19 @@ def plot_opf(case, result, path: str | Path) -> Path:
     ax1.set_title(f"{case.name} {result.formulation.upper()} OPF: {result.objective:.2f} $/h, "
                   f"shed {result.shed_total_mw:.2f} MW, losses {ac.losses_mw:.2f} MW; "
                   f"AC check {state}", fontsize=10)
-    load = np.nan_to_num(ac.loading_pct)
-    rows = np.arange(1, load.size + 1)
-    colors = np.where(load > 100, "tab:red", "tab:blue")
-    ax2.bar(rows, load, color=colors, width=0.8)
-    ax2.axhline(100, color="k", lw=0.8, ls="--")
-    ax2.set_xlabel("branch (row in the case file)")
-    ax2.set_ylabel("loading (% of rateA)")
+    if np.isfinite(ac.loading_pct).any():
+        load = np.nan_to_num(ac.loading_pct)
+        rows = np.arange(1, load.size + 1)
+        colors = np.where(load > 100, "tab:red", "tab:blue")
+        ax2.bar(rows, load, color=colors, width=0.8)
+        ax2.axhline(100, color="k", lw=0.8, ls="--")
+        ax2.set_xlabel("branch (row in the case file)")
+        ax2.set_ylabel("loading (% of rateA)")
+    else:                       # an empty chart would read as "every branch unloaded"
+        ax2.axis("off")
+        ax2.text(0.5, 0.5, "no thermal ratings in the case (rateA = 0 on every branch): "
+                 "branch loadings are undefined", ha="center", va="center",
+                 transform=ax2.transAxes, fontsize=10)
     out = Path(path)
     fig.savefig(out, dpi=110)
     plt.close(fig)

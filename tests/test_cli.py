@@ -75,6 +75,10 @@ def test_opf_islanded_socp(capsys):
 def test_opf_human_report(capsys):
     code, out, _ = run(capsys, "opf", "case118", "--dfacts", "7=0.2")
     assert code == 0 and "AC check" in out and "operating cost" in out
+    # case118 has no rateA: said so, not "max loading nan%"
+    assert "no thermal ratings" in out and "nan" not in out and "100% loading" not in out
+    code, out, _ = run(capsys, "opf", "case30")
+    assert code == 0 and "max loading" in out and "no thermal ratings" not in out
 
 
 @pytest.mark.parametrize("argv, words", [
@@ -120,6 +124,21 @@ def test_opf_plot_writes_a_png(capsys, tmp_path):
     code, out, _ = run(capsys, "opf", "case30", "--plot", str(path), "--json")
     assert code == 0 and json.loads(out)["plot"] == str(path)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
+
+
+def test_opf_plot_of_a_case_without_ratings_says_so(capsys, tmp_path, monkeypatch):
+    import matplotlib.axes
+    said = []
+    original = matplotlib.axes.Axes.text
+
+    def text(self, x, y, s, *args, **kwargs):
+        said.append(s)
+        return original(self, x, y, s, *args, **kwargs)
+    monkeypatch.setattr(matplotlib.axes.Axes, "text", text)
+    path = tmp_path / "opf118.png"
+    code, _, _ = run(capsys, "opf", "case118", "--plot", str(path), "--json")
+    assert code == 0 and path.stat().st_size > 10_000
+    assert any("no thermal ratings" in s for s in said)
 
 
 def test_pf_json_survives_an_unconverged_solve(capsys, tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from fedrl.cli.common import (
@@ -136,19 +137,21 @@ def _print_opf(case, res, args) -> None:
                   f"{b.deviation_mw[i]:>8.3f} {b.soc_next_mwh[i]:>9.3f}")
     if ac is not None:
         state = "converged" if ac.converged else f"DID NOT CONVERGE (mismatch {ac.mismatch:.2e})"
-        print(f"  AC check: {state}; V in [{ac.vm_min:.4f}, {ac.vm_max:.4f}] p.u., max loading "
-              f"{ac.max_loading_pct:.1f}%, losses {ac.losses_mw:.3f} MW, slack bus "
-              f"{ac.slack_bus} moved {ac.slack_shift_mw:+.3f} MW")
+        rated = math.isfinite(ac.max_loading_pct)      # NaN: no branch has a rateA
+        loading = f"max loading {ac.max_loading_pct:.1f}%" if rated else "no thermal ratings"
+        print(f"  AC check: {state}; V in [{ac.vm_min:.4f}, {ac.vm_max:.4f}] p.u., {loading}, "
+              f"losses {ac.losses_mw:.3f} MW, slack bus {ac.slack_bus} moved "
+              f"{ac.slack_shift_mw:+.3f} MW")
         lo, hi = ac.v_band
+        limits = f"V in [{lo}, {hi}] p.u." + (" or 100% loading" if rated else "")
         if ac.violations:
-            print(f"  {len(ac.violations)} violation(s) of V in [{lo}, {hi}] p.u. or 100% "
-                  "loading:")
+            print(f"  {len(ac.violations)} violation(s) of {limits}:")
             for v in ac.violations[:20]:
                 print(f"    {v.kind:<13} {v.element:<11} {v.value:.4f} (limit {v.limit})")
             if len(ac.violations) > 20:
                 print(f"    ... and {len(ac.violations) - 20} more (see --json)")
         else:
-            print(f"  no violations of V in [{lo}, {hi}] p.u. or 100% loading")
+            print(f"  no violations of {limits}")
 
 
 def add_parsers(sub) -> None:
