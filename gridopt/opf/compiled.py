@@ -71,6 +71,11 @@ OSQP_REFINE_EPS = 1e-9
 # decisively (solved, infeasible or unbounded) is repeated with refinement on, so speed
 # never costs a verdict. A caller that sets ``iterative_refinement_enable`` decides alone.
 _CLARABEL_DECISIVE = ("Solved", "PrimalInfeasible", "DualInfeasible")
+# Clarabel's KKT solver: QDLDL by default, faer from this many variables plus constraint rows
+# on. On case2869pegase's DC OPF (22,156) half of QDLDL's re-solves end 'AlmostSolved' and are
+# repeated with refinement (median 72 ms); faer's factorisation solves every one in the same 12
+# iterations (42 ms, objectives equal to 1e-8). Below it QDLDL is as fast or faster.
+CLARABEL_FAER_ABOVE = 20000
 
 
 @dataclass
@@ -131,6 +136,25 @@ def _installed_solvers() -> tuple[str, ...]:
     return tuple(cp.installed_solvers())
 
 
+def capable_solvers(problem: cp.Problem) -> tuple[str, ...]:
+    """The installed cvxpy solvers that can solve ``problem`` (SCIPY cannot solve a QP, OSQP
+    and HiGHS cannot solve a second-order cone program), asked of cvxpy's solver resolution
+    without compiling; if that private API is missing, every installed solver."""
+    try:
+        from cvxpy.reductions.solvers import solving_chain as chain
+        form = chain.make_problem_form(problem, False, False)
+    except (ImportError, AttributeError, TypeError):
+        return _installed_solvers()
+    out = []
+    for name in _installed_solvers():
+        try:
+            chain._resolve_solver(name, form, False)
+        except cp.SolverError:
+            continue
+        out.append(name)
+    return tuple(out)
+
+
 def _parametric_rows(value_map: sp.csr_matrix) -> np.ndarray:
     """Rows of a ``values = map @ [params, 1]`` map that involve a parameter (not only the 1)."""
     if value_map.shape[0] == 0:
@@ -165,8 +189,11 @@ class CompiledProblem:
         self.solver = solver.upper()
         self.settings = dict(settings or {})
         if self.solver not in _installed_solvers():
-            raise ValueError(f"solver '{solver}' is not installed; installed: "
-                             f"{', '.join(_installed_solvers())}")
+            raise ValueError(f"solver '{solver}' is not installed; installed solvers that can "
+                             f"solve this problem: {', '.join(capable_solvers(problem))}")
+        if self.solver not in (able := capable_solvers(problem)):
+            raise ValueError(f"solver '{self.solver}' cannot solve this problem; installed "
+                             f"solvers that can: {', '.join(able)}")
         self.fallback_reason: str | None = None
         self.variables = problem.variables()
         self.parameters = problem.parameters()
@@ -449,6 +476,8 @@ class CompiledProblem:
             st.input_sparse_dropzeros = False
             st.tol_gap_abs, st.tol_gap_rel, st.tol_feas = 1e-9, 1e-9, 1e-9
             st.iterative_refinement_enable = False
+            if self.n + self.m >= CLARABEL_FAER_ABOVE:
+                st.direct_solve_method = "faer"
             for k, v in self.settings.items():
                 setattr(st, k, v)
             cones = []
