@@ -58,7 +58,7 @@ def stored_run(root: str, preset: str, seed: int, rounds: int, eval_episodes: in
     ev = store.evaluation(run, episodes=eval_episodes, baselines=BASELINES,
                           trained=("trained", "trained_sampled"))
     return _record(preset, seed, run.config, rows, ev,
-                   {"calibration_s": float("nan"),
+                   {"calibration_s": None,
                     "train_s": float(sum(r["wall_s"] for r in rows)),
                     "eval_s": time.perf_counter() - t2,
                     "timing_source": f"stored run {run.folder.root}"})
