@@ -318,8 +318,8 @@ def fl_vs_local(store: RunStore, s: Settings, out: Path) -> dict:
         for b, v in res[p]["baselines"].items():
             ax.axhline(v * k, color="grey", lw=0.8, ls=":")
             ax.annotate(b, (0, v * k), fontsize=7, color="grey")
-        ax.set_title(f"fig:detrate_quality — {p} (training episodes, {SMOOTH}-round mean; "
-                     "baselines: held-out evaluation)", fontsize=9)
+        ax.set_title(f"fig:detrate_quality — {p}\ntraining episodes ({SMOOTH}-round mean); "
+                     "baselines: held-out evaluation, seed 0", fontsize=9)
         ax.set_xlabel("round")
         ax.set_ylabel("episodic reward")
         ax.legend(fontsize=6, ncol=2)
