@@ -181,11 +181,13 @@ class IslandingEventTracker:
                                         during=e.during, episode=e.episode))
         ev = self.events + still
         if not ev:
-            return {"events": 0, "open_events": 0, "attack_triggered_fraction": 0.0,
-                    "mean_duration": 0.0,
-                    "median_duration": 0.0, "shed_energy_mwh": 0.0,
-                    "neighbour_co_island_rate": 0.0, "neighbour_vm_min": float("nan"),
-                    "neighbour_vm_min_mean": float("nan"), "neighbour_cost_shift": 0.0}
+            # no event: counts are 0, per-event figures are undefined (NaN), so that averaging
+            # them over runs never mixes a run without islanding in as "0-step events"
+            nan = float("nan")
+            return {"events": 0, "open_events": 0, "attack_triggered_fraction": nan,
+                    "mean_duration": nan, "median_duration": nan, "shed_energy_mwh": 0.0,
+                    "neighbour_co_island_rate": nan, "neighbour_vm_min": nan,
+                    "neighbour_vm_min_mean": nan, "neighbour_cost_shift": nan}
         durations = np.array([e.duration for e in ev], float)
         shed = sum(s.shed_mw for e in ev for s in e.during.get(e.mg, [])) * self.dt_h
         co, pairs, vmins, shifts = 0, 0, [], []

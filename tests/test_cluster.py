@@ -135,4 +135,7 @@ def test_event_tracker_accumulates_over_episodes_and_counts_open_events():
     assert tr.statistics()["events"] == 4 and tr.statistics()["open_events"] == 0
     assert tr.events[-1].duration == 2
     tr.clear()
-    assert tr.statistics()["events"] == 0
+    st = tr.statistics()
+    assert st["events"] == 0 and st["shed_energy_mwh"] == 0.0
+    # per-event figures of no events are undefined, not 0 (a mean over runs must skip them)
+    assert np.isnan(st["mean_duration"]) and np.isnan(st["attack_triggered_fraction"])

@@ -91,9 +91,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
               f"{m['eta_q']:>6.3f} {m['mean_reward']:>8.3f} {m['mean_delta_cost']:>8.2f} "
               f"{m['mean_abs_imbalance_mw']:>9.2f} {m['shed_mwh']:>9.3f}")
     st = out["islanding"]
-    print(f"islanding: {st['events']} events ({st['open_events']} still open), "
-          f"{st['attack_triggered_fraction']:.0%} during an attack, median duration "
-          f"{st['median_duration']:.0f} steps, shed {st['shed_energy_mwh']:.3f} MWh")
+    if st["events"]:
+        print(f"islanding: {st['events']} events ({st['open_events']} still open), "
+              f"{st['attack_triggered_fraction']:.0%} during an attack, median duration "
+              f"{st['median_duration']:.0f} steps, shed {st['shed_energy_mwh']:.3f} MWh")
+    else:
+        print("islanding: no events")
     if args.plot:
         print(f"wrote {out['plot']}")
     return EXIT_OK
