@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from detection import DetectorConfig, Knowledge
 from detection.detector import MIN_CALIBRATION_STEPS
 
+TIE_MODES = ("coupled", "scheduled")
+
 
 @dataclass
 class RewardWeights:
@@ -122,6 +124,14 @@ class EnvConfig:
     local_capacity: float = 0.9
     # the real-time imbalance price, as a multiple of the MG's mean marginal import price
     imbalance_price_ratio: float = 3.0
+    # how the tie requests of neighbouring microgrids meet (MicrogridClusterEnv.set_tie_schedule):
+    # "coupled" settles the requests both MGs make at the same step (every MG's step depends on
+    # its neighbours' actions); "scheduled" settles each MG's own request against the one its
+    # neighbour published beforehand for that step (the paper's quasi-static exchange
+    # schedule), so that a microgrid steps independently of the others' actions and streams
+    ties: str = "coupled"
+    # the microgrids this environment steps (None: all); a subset needs ties="scheduled"
+    agents: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.reward, dict):
@@ -130,6 +140,18 @@ class EnvConfig:
             self.detector = DetectorConfig(**self.detector)
         if self.nan_actions not in ("raise", "replace"):
             raise ValueError("nan_actions must be 'raise' or 'replace'")
+        if self.ties not in TIE_MODES:
+            raise ValueError(f"ties must be 'coupled' or 'scheduled', got {self.ties!r}")
+        if self.agents is not None:
+            if isinstance(self.agents, str) or not all(isinstance(a, str) for a in self.agents):
+                raise ValueError(f"agents must be a sequence of microgrid names, got "
+                                 f"{self.agents!r}")
+            self.agents = tuple(self.agents)
+            if not self.agents or len(set(self.agents)) != len(self.agents):
+                raise ValueError(f"agents must name distinct microgrids, got {self.agents!r}")
+            if self.ties != "scheduled":
+                raise ValueError("stepping a subset of the microgrids needs ties='scheduled' "
+                                 "(coupled ties need every microgrid's request)")
         Knowledge.parse(self.knowledge)
         if self.imbalance_price_ratio < 0:
             raise ValueError("imbalance_price_ratio must be >= 0")

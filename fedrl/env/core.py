@@ -35,6 +35,17 @@ the tie channel and the settlement. Rewards (:class:`RewardWeights`) are normali
 MG's own scale. The no-MTD reference cost of ``Delta C`` depends on the MG and the step only
 (Algorithm 1 restores baseline loads every episode) and is computed once, at the first reset.
 
+**Tie modes** (``EnvConfig.ties``). ``"coupled"`` (the default) settles, every step, the
+requests both ends of a tie make at that step: each MG's step depends on its neighbours'
+actions, and every MG draws its measurement noise and attacks from the cluster's shared
+streams. ``"scheduled"`` settles each MG's own request against the request its neighbour
+*published* for that step beforehand (:meth:`MicrogridClusterEnv.set_tie_schedule`, the paper's
+quasi-static exchange schedule; zero until one is set), treats the neighbours as connected
+(they follow their schedule), and gives every MG its own noise and attack streams: a
+microgrid's trajectory then depends on its own actions, the schedule and the seed only, so an
+environment that steps one MG alone (``EnvConfig.agents``, what a federated client runs) and
+one that steps all of them give that MG the same steps bit for bit.
+
 The detector is calibrated by Algorithm 1's warm-up (200 steps on the 30-bus cluster, 280 on the
 118-bus one; random-uniform actions 75 % of the time, zero 25 %; no attacks), then frozen; its
 state is saved with :meth:`MicrogridClusterEnv.calibration_state` and restored through
@@ -185,8 +196,19 @@ class MicrogridClusterEnv(ParallelEnv):
                               load_ar=cfg.load_ar, load_mix=cfg.load_mix,
                               local_capacity=cfg.local_capacity, k_steps=cfg.k_steps,
                               meter_accuracy=cfg.meter_accuracy, meter_floor=cfg.meter_floor)
-        self.mgs = [_MG(mg, cfg, self.cluster, i) for i, mg in enumerate(self.cluster.microgrids)]
+        names = [mg.name for mg in self.cluster.microgrids]
+        if cfg.agents is not None:
+            unknown = sorted(set(cfg.agents) - set(names))
+            if unknown:
+                raise ValueError(f"agents {unknown} are not microgrids of {cfg.preset} "
+                                 f"({', '.join(names)})")
+        active = [i for i, a in enumerate(names) if cfg.agents is None or a in cfg.agents]
+        self.mgs = [_MG(self.cluster.microgrids[i], cfg, self.cluster, i) for i in active]
         self.possible_agents = [m.mg.name for m in self.mgs]
+        self._scheduled = cfg.ties == "scheduled"
+        # the neighbours' published requests, in units of the tie capacity: [i, j, k] is what
+        # MG i asks to export to MG j at step k of an episode (set_tie_schedule)
+        self._schedule = np.zeros((len(names), len(names), cfg.k_steps))
         self.agents: list[str] = []
         self.render_mode = None
         self._features = []
@@ -214,10 +236,11 @@ class MicrogridClusterEnv(ParallelEnv):
             if isinstance(state, (str, Path)):
                 state = json.loads(Path(state).read_text())
             self.load_calibration(state)
-        self._rng = np.random.default_rng(cfg.seed)
-        self._attack_rng = np.random.default_rng([cfg.seed, 1])
+        self._seed_streams(cfg.seed)
         self._scales: list[tuple[float, float]] = []
-        self.tracker = IslandingEventTracker([m.neighbours for m in self.mgs],
+        position = {m.index: p for p, m in enumerate(self.mgs)}    # neighbours stepped here
+        self.tracker = IslandingEventTracker([[position[j] for j in m.neighbours
+                                               if j in position] for m in self.mgs],
                                              self.cluster.dt_h)
         self._k = 0
 
@@ -238,8 +261,7 @@ class MicrogridClusterEnv(ParallelEnv):
     # ------------------------------------------------------------------ reset / calibration
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
-            self._attack_rng = np.random.default_rng([seed, 1])
+            self._seed_streams(seed)
         if not self._references_ready:
             self._prepare_references()
         if not self.calibrated:
@@ -260,6 +282,41 @@ class MicrogridClusterEnv(ParallelEnv):
                 islanded=False, hold=0, export_mw=0.0, gross_tie_mw=0.0, step=0,
                 mtd_effort=0.0))
         return obs, {a: {"step": 0} for a in self.agents}
+
+    def _seed_streams(self, seed: int) -> None:
+        """The random streams of an episode: the cluster's shared noise and attack streams
+        (coupled ties), or every MG's own (scheduled ties: independent of the other MGs)."""
+        self._rng = np.random.default_rng(seed)
+        self._attack_rng = np.random.default_rng([seed, 1])
+        for m in self.mgs:
+            m.noise_rng = np.random.default_rng([seed, 2, m.index]) if self._scheduled \
+                else self._rng
+            m.attack_rng = np.random.default_rng([seed, 3, m.index]) if self._scheduled \
+                else self._attack_rng
+
+    def set_tie_schedule(self, schedule: np.ndarray) -> None:
+        """Publish the tie requests the neighbours make in ``ties="scheduled"`` mode.
+
+        ``schedule[i, j, k]`` is what microgrid ``i`` (0-based, of the whole cluster) asks to
+        export to ``j`` at step ``k`` of an episode, as a fraction of the tie capacity in
+        ``[-1, 1]`` (negative: import); entries of MG pairs without a tie are not read. It
+        holds for every episode until the next call. MG ``i``'s exchange with ``j`` at step
+        ``k`` is then ``(p_ij - schedule[j, i, k] * capacity) / 2`` within the capacity, its
+        own request ``p_ij`` from its action.
+        """
+        if not self._scheduled:
+            raise ValueError("a tie schedule needs ties='scheduled' (coupled ties settle the "
+                             "requests both microgrids make at the same step)")
+        n = len(self.cluster.microgrids)
+        want = (n, n, self.config.k_steps)
+        arr = np.asarray(schedule, dtype=float)
+        if arr.shape != want:
+            raise ValueError(f"the tie schedule has shape {arr.shape}, expected {want} "
+                             "(microgrid, neighbour, step)")
+        if not np.all(np.isfinite(arr)) or np.any(np.abs(arr) > 1.0):
+            raise ValueError("the tie schedule must hold finite fractions of the tie capacity "
+                             "in [-1, 1]")
+        self._schedule = arr.copy()
 
     def _prepare_references(self) -> None:
         """Every (MG, step) no-MTD perfect-information bill, and the MGs' scales."""
@@ -295,6 +352,10 @@ class MicrogridClusterEnv(ParallelEnv):
         detector fitted (``total`` = warm-up steps + microgrids), e.g. to drive a progress
         bar: calibration is the slow part of a first reset (the autoencoders)."""
         cfg = self.config
+        if len(self.mgs) != len(self.cluster.microgrids):
+            raise ValueError("an environment of a subset of the microgrids cannot calibrate "
+                             "(the warm-up steps the whole cluster): pass the full cluster's "
+                             "calibration (make_env(..., calibration=...))")
         if not self._references_ready:
             self._prepare_references()
         n = steps or cfg.warmup_steps or self.cluster.warmup_steps
@@ -313,7 +374,7 @@ class MicrogridClusterEnv(ParallelEnv):
             actions = {m.mg.name: rng.uniform(m.low, m.high)
                        if rng.random() < cfg.warmup_random_fraction else np.zeros(m.low.size)
                        for m in self.mgs}
-            results = self._physics(actions, k, rng, attacks=False)
+            results = self._physics(actions, k, rng, attacks=False, coupled=True)
             for i, (m, res) in enumerate(zip(self.mgs, results)):
                 est, loads = self._estimate(m, res)
                 buffers[i].append(res["z"])
@@ -392,11 +453,11 @@ class MicrogridClusterEnv(ParallelEnv):
     def _draw_bursts(self) -> None:
         """Decide every MG's attack state for the coming step (its own random stream)."""
         for m in self.mgs:
-            b = m.burst.step(self._attack_rng)
+            b = m.burst.step(m.attack_rng)
             if b.active and b.step_in_burst == 0:
                 level = float(m.mg.forecast(self._k)[0].sum()) / m.mean_load
-                m.attack_sign = m.stealthy.draw_sign(level, 1.0, self._attack_rng)
-                m.attack_tie = m.stealthy.draw_tie(m.tie_capacity, self._attack_rng)
+                m.attack_sign = m.stealthy.draw_sign(level, 1.0, m.attack_rng)
+                m.attack_tie = m.stealthy.draw_tie(m.tie_capacity, m.attack_rng)
             m.next_burst = b
 
     def attack_preview(self) -> dict[str, bool]:
@@ -409,7 +470,11 @@ class MicrogridClusterEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ physics (stages 1-5)
     def _physics(self, actions: dict[str, np.ndarray], k: int, rng: np.random.Generator,
-                 *, attacks: bool) -> list[dict]:
+                 *, attacks: bool, coupled: bool = False) -> list[dict]:
+        """Stages 1-5 of every MG; ``coupled`` settles the ties coupled whatever the mode
+        (the calibration warm-up, which steps the whole cluster)."""
+        if self._scheduled and not coupled:
+            return self._physics_scheduled(actions, k, attacks=attacks)
         t_other = time.perf_counter()
         parts = []
         islanded = []
@@ -433,6 +498,34 @@ class MicrogridClusterEnv(ParallelEnv):
             results.append(self._mg_physics(m, dx, bes_mw, iso, float(export), k, rng, burst,
                                             gross=sum(abs(settled[(m.index, j)])
                                                       for j in m.neighbours)))
+        return results
+
+    def _physics_scheduled(self, actions: dict[str, np.ndarray], k: int, *,
+                           attacks: bool) -> list[dict]:
+        """Stages 1-5 with scheduled ties: each MG settles its own requests against its
+        neighbours' published ones, with its own noise stream (no other MG is read)."""
+        cap = self.cluster.tie_capacity_mw
+        n = len(self.cluster.microgrids)
+        results = []
+        for m in self.mgs:
+            t_other = time.perf_counter()
+            a = actions[m.mg.name]
+            sd, sb, st, ia = m.slices
+            iso = m.islanding.step(float(a[ia]))
+            requests, ties = {}, []
+            for j, p in zip(m.neighbours, a[st]):
+                requests[(m.index, j)] = float(p)
+                requests[(j, m.index)] = float(self._schedule[j, m.index, k]) * cap
+                ties.append((m.index, j))
+            islanded = [False] * n
+            islanded[m.index] = iso
+            settled = settle_ties(requests, ties, cap, islanded)
+            flows = [settled[(m.index, j)] for j in m.neighbours]
+            self.timings["other"] += time.perf_counter() - t_other
+            burst = m.next_burst if attacks else _IDLE
+            results.append(self._mg_physics(m, a[sd], a[sb], iso, float(sum(flows)), k,
+                                            m.noise_rng, burst,
+                                            gross=sum(abs(f) for f in flows)))
         return results
 
     def _mg_physics(self, m: _MG, dx: np.ndarray, bes_mw: np.ndarray, iso: bool,
@@ -505,7 +598,7 @@ class MicrogridClusterEnv(ParallelEnv):
             if np.any(dp):
                 c = m.response.vector(dp, self._attacker_x(m))
             if burst.kind == "sparse":
-                c = c + m.sparse.vector(z_true, m.meter.sigma, self._attack_rng)
+                c = c + m.sparse.vector(z_true, m.meter.sigma, m.attack_rng)
         m.estimator.set_reactance(x)
         self.timings["estimation"] += time.perf_counter() - t2
         if res is not None:
@@ -726,7 +819,8 @@ class MicrogridClusterEnv(ParallelEnv):
         """Devices and spaces of every MG (for logs and the README)."""
         return {m.mg.name: {"dfacts_rows": [d.row for d in m.mg.dfacts],
                             "bes_buses": [u.bus for u in m.mg.bes],
-                            "neighbours": [self.possible_agents[j] for j in m.neighbours],
+                            "neighbours": [self.cluster.microgrids[j].name
+                                           for j in m.neighbours],
                             "action_size": int(m.low.size)} for m in self.mgs}
 
     def close(self) -> None:
