@@ -60,6 +60,13 @@ class TrainConfig:
     torch_threads: int = 1
     reward_window: int = 1             # R_i: the client's mean step reward over this many rounds
     env: dict = field(default_factory=dict)    # make_env overrides
+    # how the microgrids' tie requests meet: "coupled" (every step, the requests both ends make
+    # at that step) or "scheduled" (each MG against the schedule its neighbours published at
+    # the start of the round, server.tie_schedule: what the Flower engine runs, each client
+    # stepping its own MG); the schedule's levels, in units of the tie capacity, and blocks
+    ties: str = "coupled"
+    tie_scale: float = 0.5
+    tie_block: int = 12
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self) -> None:
@@ -109,9 +116,16 @@ class TrainConfig:
         need(self.embed >= 1 and all(h >= 1 for h in self.hidden) and self.head_hidden >= 1,
              "network sizes must be >= 1")
         from fedrl.env import EnvConfig
+        from fedrl.env.config import TIE_MODES
+        need(self.ties in TIE_MODES, f"ties must be coupled or scheduled, got {self.ties!r}")
+        need(0.0 <= self.tie_scale <= 1.0, f"tie_scale must be in [0, 1], got {self.tie_scale}")
+        need(isinstance(self.tie_block, int) and self.tie_block >= 1,
+             f"tie_block must be >= 1, got {self.tie_block}")
         known = {f.name for f in fields(EnvConfig)} - {"preset", "seed", "calibration"}
         unknown = set(self.env) - known
         need(not unknown, f"unknown environment options {sorted(unknown)}")
+        need(not {"ties", "agents"} & set(self.env), "the tie mode is the training option "
+                                                     "ties, not an environment override")
 
     # ------------------------------------------------------------------ persistence
     def to_dict(self) -> dict:
@@ -145,7 +159,15 @@ class TrainConfig:
         d = self.to_dict()
         for k in ("envs", "torch_threads"):
             d.pop(k)
+        if d["ties"] == "coupled":              # the keys of runs from before tie modes
+            for k in ("ties", "tie_scale", "tie_block"):
+                d.pop(k)
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
     def client_names(self) -> list[str]:
         return [f"mg_{i + 1}" for i in range(4)]
+
+    def k_steps(self) -> int:
+        """Steps per episode (the environment's ``k_steps``, overridable in ``env``)."""
+        from fedrl.env import EnvConfig
+        return int(self.env.get("k_steps", EnvConfig.k_steps))

@@ -20,13 +20,20 @@ Everything random is a function of the run's seed and the round (episode seeds, 
 minibatch order, DP noise, Byzantine noise), never of a stream carried from round to round:
 so a run resumed from its checkpoint continues exactly as the uninterrupted one, and the
 number of environment copies changes the speed, not the result.
+
+Steps 1-4 are one client's work (:meth:`Trainer.local_round`), step 5 the server's
+(:class:`fedrl.train.server.Server`): a trainer built for some of the microgrids only
+(``agents=``, scheduled ties) is what a Flower client runs (:mod:`fedrl.flower`), with the same
+code. With ``ties="scheduled"`` every MG steps against the tie schedule the server publishes
+at the start of the round (:func:`fedrl.train.server.tie_schedule`) instead of its neighbours'
+requests of the same step.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -41,20 +48,29 @@ from fedrl.agent.networks import (
 from fedrl.agent.normalizer import RunningMeanStd
 from fedrl.agent.ppo import RolloutBuffer, make_optimizer, ppo_update
 from fedrl.agent.vector import VectorCluster
-from fedrl.federation.aggregation import ClientReport, make_aggregator
-from fedrl.federation.byzantine import ByzantineClient, ByzantineSchedule, flip_rewards
-from fedrl.federation.privacy import PrivacyAccountant, privatize
+from fedrl.federation.aggregation import ClientReport
+from fedrl.federation.byzantine import flip_rewards
+from fedrl.federation.privacy import privatize
 from fedrl.train.config import ConfigError, TrainConfig
 from fedrl.train.runfolder import RunFolder
+from fedrl.train.seeds import (
+    STREAM_ACTION,
+    STREAM_DP,
+    STREAM_EPISODE,
+    STREAM_INIT,
+    STREAM_MINIBATCH,
+    STREAM_MTD,
+)
+from fedrl.train.seeds import seed as _seed
+from fedrl.train.server import (
+    Server,
+    Upload,
+    byzantine_schedule,
+    merge_row,
+    server_row,
+    tie_schedule,
+)
 
-
-def _seed(*parts: int) -> int:
-    """A 63-bit seed from integers (numpy's SeedSequence: independent streams)."""
-    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(2, np.uint64)[0]
-               >> np.uint64(1))
-
-
-STREAM_EPISODE, STREAM_ACTION, STREAM_MINIBATCH, STREAM_SERVER, STREAM_INIT, STREAM_MTD = range(6)
 # what the round's metrics read of every step's infos (the rest stays in the worker)
 INFO_KEYS = ("attack", "detector", "reward_terms", "delta_cost", "shed_mw", "islanded",
              "mtd_effort")
@@ -77,68 +93,84 @@ class Client:
         return self.action_map.size
 
 
-def _plain(obj):
-    """JSON-ready copy of a diagnostics value (numpy scalars and arrays to Python)."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
+@dataclass
+class LocalRound:
+    """The clients' side of a round: what each reports to the server, and its own records."""
 
-
-def serialize_upload(update: np.ndarray, report: ClientReport) -> bytes:
-    """What a client sends: the flat float32 encoder update and its three scalars."""
-    head = np.array([report.reward, report.quality, report.n_samples], np.float64)
-    return np.asarray(update, np.float32).tobytes() + head.tobytes()
+    per: dict[str, dict]                 # each client's detection and reward metrics
+    ppo: dict[str, dict]                 # each client's PPO statistics
+    uploads: list[Upload] = field(default_factory=list)      # mode fl only
+    env_s: float = 0.0
+    learn_s: float = 0.0
 
 
 class Trainer:
-    """The round loop of Algorithm 1 over one run folder (``run=None``: in memory only)."""
+    """The round loop of Algorithm 1 over one run folder (``run=None``: in memory only).
+
+    ``agents`` builds the clients of these microgrids only (scheduled ties, mode ``fl``, the
+    private critic): a Flower client's share of the work, with no server of its own.
+    ``dp_entropy`` mixes a client-private number into the DP noise streams, so that a server
+    knowing the run's seed cannot reproduce the noise (the Flower deployment's clients)."""
 
     def __init__(self, cfg: TrainConfig, run: RunFolder | None = None, *,
                  calibration: dict | None = None,
-                 on_round: Callable[[dict], None] | None = None) -> None:
+                 on_round: Callable[[dict], None] | None = None,
+                 agents: Sequence[str] | None = None, dp_entropy: int | None = None) -> None:
         if cfg.episodes % cfg.envs:
             raise ConfigError(f"episodes ({cfg.episodes}) must be a multiple of envs "
                               f"({cfg.envs}): every copy runs the same number of episodes")
+        if agents is not None and (cfg.ties != "scheduled" or cfg.mode != "fl"
+                                   or cfg.critic != "private"):
+            raise ConfigError("a trainer of some of the microgrids needs ties scheduled, mode "
+                              "fl and the private critic (nothing else may read another MG)")
         self.cfg = cfg
         self.run = run
         self.on_round = on_round
+        self.dp_entropy = dp_entropy
         torch.set_num_threads(cfg.torch_threads)
         self.env_kwargs = {"preset": cfg.preset, "seed": cfg.seed, **cfg.env}
+        if cfg.ties == "scheduled":
+            self.env_kwargs["ties"] = "scheduled"
         if calibration is None:
             from fedrl.env import make_env
             probe = make_env(**self.env_kwargs)
             probe.reset(seed=cfg.seed)
             calibration = probe.calibration_state()
         self.calibration = calibration
+        if agents is not None:
+            self.env_kwargs["agents"] = tuple(agents)
         self.vec = VectorCluster({**self.env_kwargs, "calibration": calibration}, cfg.envs,
                                  info_keys=INFO_KEYS)
         self._spaces()
         self.clients = self._make_clients()
-        self.global_vec = encoder_vector(self.clients[0].model) if cfg.mode == "fl" else None
-        self.accountant = PrivacyAccountant() if cfg.dp_sigma > 0 else None
-        params = {"trimmed_mean": {"beta": cfg.beta}, "reward_weighted": {"beta": cfg.beta},
-                  "krum": {"f": cfg.krum_f}}.get(cfg.aggregator, {})
-        self.aggregate = make_aggregator(cfg.aggregator, **params)
-        n = len(self.clients)
-        self.byzantine = ByzantineSchedule([ByzantineClient(i, cfg.byz_attack, cfg.byz_start)
-                                            for i in range(n - cfg.byzantine, n)])
+        # the server of the in-process engine; a trainer of some microgrids has none
+        self.server = Server(cfg, encoder_vector(self.clients[0].model)) \
+            if cfg.mode == "fl" and agents is None else None
+        self.byzantine = byzantine_schedule(cfg)      # label_flip is the client's own doing
         self.rounds_done = 0
         self.reward_history: list[list[float]] = [[] for _ in self.clients]
-        self.last_uploads: list[bytes] = []
         # clients that run PPO (None: all); the others act with frozen models (a transfer study)
         self.trainable: set[int] | None = None
+
+    # what the in-process server holds, under the names the trainer always had
+    @property
+    def global_vec(self) -> np.ndarray | None:
+        return None if self.server is None else self.server.global_vec
+
+    @property
+    def accountant(self):
+        return None if self.server is None else self.server.accountant
+
+    @property
+    def last_uploads(self) -> list[bytes]:
+        return [] if self.server is None else self.server.last_uploads
 
     # ------------------------------------------------------------------ setup
     def _spaces(self) -> None:
         from fedrl.env import make_env
         env = self.vec.local or make_env(**self.env_kwargs, calibration=self.calibration)
         self.agents = list(env.possible_agents)
+        self.indices = [m.index for m in env.mgs]           # in the whole cluster
         self.obs_dim = int(env.observation_space(self.agents[0]).shape[0])
         self.bounds = {a: (env.mgs[i].low.copy(), env.mgs[i].high.copy())
                        for i, a in enumerate(self.agents)}
@@ -156,9 +188,10 @@ class Trainer:
         crit = len(self.agents) if cfg.critic == "central" else 1
         models = []
         shared = None
-        for i, a in enumerate(self.agents):
+        for p, a in enumerate(self.agents):
+            i = self.indices[p]
             low, high = self.bounds[a]
-            amap = self._action_map(i)
+            amap = self._action_map(p)
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(_seed(cfg.seed, STREAM_INIT, i))
                 # the policy starts at the operator's status quo: no MTD, no BES or tie
@@ -167,7 +200,7 @@ class Trainer:
                 if amap.mtd is not None:
                     null[amap.mtd] = 2.0 * cfg.mtd_init - 1.0
                 log_std = np.full(amap.size, cfg.log_std_init)
-                log_std[amap.mtd or self.dfacts_slices[i]] = cfg.log_std_dfacts
+                log_std[amap.mtd or self.dfacts_slices[p]] = cfg.log_std_dfacts
                 m = ActorCritic(self.obs_dim, amap.size, hidden=cfg.hidden, embed=cfg.embed,
                                 head_hidden=cfg.head_hidden, log_std_init=log_std,
                                 critic_inputs=crit, mean_init=null)
@@ -182,32 +215,34 @@ class Trainer:
                 load_encoder_vector(m, phi0)
         clients = []
         joint = make_optimizer(models, cfg.ppo) if cfg.mode == "central" else None
-        for i, (a, m) in enumerate(zip(self.agents, models)):
+        for p, (a, m) in enumerate(zip(self.agents, models)):
             opt = joint if joint is not None else make_optimizer([m], cfg.ppo)
-            clients.append(Client(a, i, m, opt, RunningMeanStd((self.obs_dim,)),
-                                  self._action_map(i), RunningMeanStd(())))
+            clients.append(Client(a, self.indices[p], m, opt, RunningMeanStd((self.obs_dim,)),
+                                  self._action_map(p), RunningMeanStd(())))
         self.joint_optimizer = joint
         return clients
 
     # ------------------------------------------------------------------ one round
-    def _collect(self, r: int) -> tuple[list[RolloutBuffer], list[list[dict]], list[np.ndarray]]:
-        """``E_ep`` episodes over the env copies; per client its buffer, infos and raw obs."""
+    def _collect(self, r: int) -> tuple[dict[int, RolloutBuffer], dict[int, list[dict]],
+                                        dict[int, np.ndarray]]:
+        """``E_ep`` episodes over the env copies; per client (by its index) its buffer, infos
+        and raw observations."""
         cfg, n_env = self.cfg, self.cfg.envs
-        bufs = [RolloutBuffer() for _ in self.clients]
-        infos: list[list[dict]] = [[] for _ in self.clients]
-        raw: list[list[np.ndarray]] = [[] for _ in self.clients]
+        bufs = {c.index: RolloutBuffer() for c in self.clients}
+        infos: dict[int, list[dict]] = {c.index: [] for c in self.clients}
+        raw: dict[int, list[np.ndarray]] = {c.index: [] for c in self.clients}
         central = cfg.critic == "central"
         for start in range(0, cfg.episodes, n_env):
             eps = list(range(start, start + n_env))
             seeds = [_seed(cfg.seed, STREAM_EPISODE, r, e) for e in eps]
             obs = [o for o, _ in self.vec.reset(seeds)]
-            gens = [[torch.Generator().manual_seed(_seed(cfg.seed, STREAM_ACTION, r, e, c.index))
-                     for c in self.clients] for e in eps]
-            coins = [[np.random.default_rng(_seed(cfg.seed, STREAM_MTD, r, e, c.index))
-                      for c in self.clients] for e in eps]
-            per_env = [[RolloutBuffer() for _ in self.clients] for _ in eps]
-            env_infos = [[[] for _ in self.clients] for _ in eps]
-            env_raw = [[[] for _ in self.clients] for _ in eps]
+            gens = [{c.index: torch.Generator().manual_seed(
+                _seed(cfg.seed, STREAM_ACTION, r, e, c.index)) for c in self.clients} for e in eps]
+            coins = [{c.index: np.random.default_rng(_seed(cfg.seed, STREAM_MTD, r, e, c.index))
+                      for c in self.clients} for e in eps]
+            per_env = [{c.index: RolloutBuffer() for c in self.clients} for _ in eps]
+            env_infos = [{c.index: [] for c in self.clients} for _ in eps]
+            env_raw = [{c.index: [] for c in self.clients} for _ in eps]
             for _ in range(self.k_steps):
                 actions = [{} for _ in eps]
                 pending = []
@@ -245,7 +280,7 @@ class Trainer:
                         bufs[c.index].data[k].extend(vals)
                     infos[c.index].extend(env_infos[j][c.index])
                     raw[c.index].extend(env_raw[j][c.index])
-        return bufs, infos, [np.stack(x) for x in raw]
+        return bufs, infos, {i: np.stack(x) for i, x in raw.items()}
 
     def _discounted(self, rewards: np.ndarray, ends: list[bool]) -> np.ndarray:
         """The running discounted return ``G_t = gamma G_{t-1} + r_t`` of every step, restarted
@@ -309,11 +344,41 @@ class Trainer:
                 "mtd_effort": float(np.mean([x["mtd_effort"] for x in infos]))}
 
     def run_round(self, r: int) -> dict:
+        """One round in process: every client's :meth:`local_round`, then the server's."""
         cfg = self.cfg
+        t0 = time.perf_counter()
+        schedule = tie_schedule(cfg, r) if cfg.ties == "scheduled" else None
+        local = self.local_round(r, self.global_vec, schedule)
+        agg_info: dict = {}
+        if cfg.mode == "fl":
+            agg_info = self.server.federate(r, local.uploads)
+        epsilon = self.server.epsilon() if self.server is not None else None
+        self.rounds_done = r + 1
+        timing = {"wall_s": time.perf_counter() - t0, "env_s": local.env_s,
+                  "learn_s": local.learn_s,
+                  "env_steps_per_s": cfg.episodes * self.k_steps / max(local.env_s, 1e-9)}
+        row = merge_row(server_row(r, agg_info, epsilon, timing), local.per, local.ppo)
+        if self.run is not None:
+            self.run.append_metrics(row)
+            self.run.save_checkpoint(self.rounds_done, self.state_dict())
+        if self.on_round is not None:
+            self.on_round(row)
+        return row
+
+    def local_round(self, r: int, global_vec: np.ndarray | None = None,
+                    schedule: np.ndarray | None = None) -> LocalRound:
+        """Steps 1-4 of round ``r`` for this trainer's clients: load the server's encoder
+        ``global_vec`` (mode ``fl``), act for ``E_ep`` episodes (against the published tie
+        ``schedule`` with scheduled ties), the PPO updates, and the uploads."""
+        cfg = self.cfg
+        if (schedule is None) != (cfg.ties != "scheduled"):
+            raise ValueError("a tie schedule is needed with scheduled ties, and only then")
         t0 = time.perf_counter()
         if cfg.mode == "fl":
             for c in self.clients:
-                load_encoder_vector(c.model, self.global_vec)
+                load_encoder_vector(c.model, global_vec)
+        if schedule is not None:
+            self.vec.call("set_tie_schedule", schedule)
         bufs, infos, raw = self._collect(r)
         t_env = time.perf_counter() - t0
         per = {c.name: self._client_metrics(infos[c.index]) for c in self.clients}
@@ -346,67 +411,31 @@ class Trainer:
         for c in self.clients:                      # statistics for the next round's inputs
             c.obs_rms.update(raw[c.index])
         t_learn = time.perf_counter() - t0 - t_env
-        # reports and uploads
-        for c in self.clients:
-            self.reward_history[c.index].append(per[c.name]["step_reward"])
-        agg_info: dict = {}
-        if cfg.mode == "fl":
-            agg_info = self._federate(r, per, [len(b) for b in bufs])
-        epsilon = self.accountant.epsilon(cfg.dp_delta) if self.accountant else None
-        self.rounds_done = r + 1
-        row = self._row(r, per, ppo_stats, agg_info, epsilon,
-                        {"wall_s": time.perf_counter() - t0, "env_s": t_env,
-                         "learn_s": t_learn,
-                         "env_steps_per_s": cfg.episodes * self.k_steps / max(t_env, 1e-9)})
-        if self.run is not None:
-            self.run.append_metrics(row)
-            self.run.save_checkpoint(self.rounds_done, self.state_dict())
-        if self.on_round is not None:
-            self.on_round(row)
-        return row
+        for p, c in enumerate(self.clients):
+            self.reward_history[p].append(per[c.name]["step_reward"])
+        uploads = self._uploads(r, per, {i: len(b) for i, b in bufs.items()}, global_vec) \
+            if cfg.mode == "fl" else []
+        return LocalRound(per, ppo_stats, uploads, t_env, t_learn)
 
-    def _federate(self, r: int, per: dict, sizes: list[int]) -> dict:
+    def _uploads(self, r: int, per: dict, sizes: dict[int, int],
+                 global_vec: np.ndarray) -> list[Upload]:
+        """Every client's upload: ``Delta Phi_i = Phi_i - Phi^r`` (clipped and noised per
+        ``eq:dp_clip`` from the client's own stream), ``R_i``, ``eta_q,i`` and ``n_i``."""
         cfg = self.cfg
-        rng = np.random.default_rng(_seed(cfg.seed, STREAM_SERVER, r))
-        updates, reports = [], []
-        for c in self.clients:
-            delta = encoder_vector(c.model) - self.global_vec
+        out = []
+        for p, c in enumerate(self.clients):
+            delta = encoder_vector(c.model) - global_vec
             if cfg.dp_sigma > 0:
-                delta, _ = privatize(delta, cfg.dp_clip, cfg.dp_sigma, rng)
-            hist = self.reward_history[c.index][-cfg.reward_window:]
-            reports.append(ClientReport(reward=float(np.mean(hist)),
-                                        quality=float(per[c.name]["eta_q"]),
-                                        n_samples=float(sizes[c.index])))
-            updates.append(np.asarray(delta, np.float32))
-        updates = np.stack(updates)
-        updates, reports, byz = self.byzantine.apply(updates, reports, r, rng)
-        self.last_uploads = [serialize_upload(u, rep) for u, rep in zip(updates, reports)]
-        update, diag = self.aggregate(updates, reports)
-        self.global_vec = (self.global_vec.astype(np.float64) + update).astype(np.float32)
-        if self.accountant is not None:
-            self.accountant.step(cfg.dp_sigma, cfg.dp_clip)
-        weights = [float(w) for w in diag["weights"]]
-        excluded = [int(i) for i in diag.get("excluded", [])]
-        return {"rule": cfg.aggregator, "weights": weights, "excluded": excluded,
-                "rejected": _plain(diag.get("rejected", [])),
-                "byzantine": [int(b) for b in byz],
-                "update_norm": float(np.linalg.norm(update)),
-                "upload_norms": [float(np.linalg.norm(u)) for u in updates]}
-
-    def _row(self, r: int, per: dict, ppo_stats: dict, agg: dict, epsilon, timing: dict) -> dict:
-        keys = [k for k, v in next(iter(per.values())).items() if isinstance(v, float)]
-        mean = {k: float(np.nanmean([p[k] for p in per.values()])) for k in keys}
-        mean["mean_fpr"] = mean["fpr"]
-        clients = {}
-        for i, (name, p) in enumerate(per.items()):
-            clients[name] = dict(p)
-            clients[name]["ppo"] = ppo_stats.get(name, {})
-            if agg:
-                clients[name]["weight"] = agg["weights"][i]
-                clients[name]["excluded"] = i in agg["excluded"]
-        return {"round": r, "mean_reward": mean["episodic_reward"],
-                "mean_step_reward": mean["step_reward"], "mean": mean, "clients": clients,
-                "aggregation": agg, "epsilon": epsilon, **timing}
+                parts = (cfg.seed, STREAM_DP, r, c.index) + \
+                    (() if self.dp_entropy is None else (self.dp_entropy,))
+                delta, _ = privatize(delta, cfg.dp_clip, cfg.dp_sigma,
+                                     np.random.default_rng(_seed(*parts)))
+            hist = self.reward_history[p][-cfg.reward_window:]
+            report = ClientReport(reward=float(np.mean(hist)),
+                                  quality=float(per[c.name]["eta_q"]),
+                                  n_samples=float(sizes[c.index]))
+            out.append(Upload(c.index, c.name, np.asarray(delta, np.float32), report))
+        return out
 
     # ------------------------------------------------------------------ the run
     def train(self, rounds: int | None = None) -> list[dict]:
@@ -423,12 +452,13 @@ class Trainer:
         self.vec.close()
 
     # ------------------------------------------------------------------ state
-    def deployed_models(self) -> list[ActorCritic]:
+    def deployed_models(self, global_vec: np.ndarray | None = None) -> list[ActorCritic]:
         """The clients' models as they act after training: in ``fl`` with the server's final
-        encoder."""
+        encoder (``global_vec``, by default the in-process server's)."""
         if self.cfg.mode == "fl":
             for c in self.clients:
-                load_encoder_vector(c.model, self.global_vec)
+                load_encoder_vector(c.model, self.global_vec if global_vec is None
+                                    else global_vec)
         return [c.model for c in self.clients]
 
     def state_dict(self) -> dict:
@@ -447,8 +477,8 @@ class Trainer:
 
     def load_state_dict(self, state: dict) -> None:
         self.rounds_done = int(state["rounds_done"])
-        if state["global"] is not None:
-            self.global_vec = np.asarray(state["global"], np.float32).copy()
+        if state["global"] is not None and self.server is not None:
+            self.server.global_vec = np.asarray(state["global"], np.float32).copy()
         for c, s in zip(self.clients, state["clients"]):
             c.model.load_state_dict(s["model"])
             if s["optimizer"] is not None:
@@ -461,8 +491,9 @@ class Trainer:
             self.accountant.load_state_dict(state["accountant"])
         self.reward_history = [list(h) for h in state["reward_history"]]
 
-    def final_state(self) -> dict:
-        models = self.deployed_models()
+    def final_state(self, global_vec: np.ndarray | None = None) -> dict:
+        """``final/model.pt``: every client's deployed model, the bounds, the calibration."""
+        models = self.deployed_models(global_vec)
         return {"config": self.cfg.to_dict(), "agents": self.agents, "obs_dim": self.obs_dim,
                 "dfacts_slices": [[s.start, s.stop] for s in self.dfacts_slices],
                 "models": [m.state_dict() for m in models],
