@@ -22,7 +22,7 @@ from fedrl.cli.common import (
 
 # the options that make a run (None: the configuration's default, or the resumed run's)
 RUN_OPTIONS = ("preset", "mode", "rounds", "episodes", "aggregator", "byzantine", "byz_attack",
-               "byz_start", "dp_sigma", "dp_clip", "dp_delta", "seed", "critic", "beta")
+               "byz_start", "dp_sigma", "dp_clip", "dp_delta", "seed", "critic", "beta", "ties")
 SPEED_OPTIONS = ("envs",)
 
 
@@ -87,6 +87,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     from fedrl.train.runfolder import RunFolder, RunFolderError
 
     cfg, given = _config(args)
+    flower = args.engine == "flower"
+    if flower:
+        from fedrl.flower import FLOWER_HINT, flwr_available
+        if not flwr_available():
+            raise InputError(FLOWER_HINT)
+        if args.resume:
+            raise InputError("--engine flower does not resume a run yet: start it again, or "
+                             "--resume it with the in-process engine")
+        if given.get("ties") == "coupled":
+            raise InputError("--engine flower runs --ties scheduled (each MG steps its own "
+                             "microgrid against the published tie schedule)")
+        if cfg.mode != "fl" or cfg.critic != "private":
+            raise InputError("--engine flower runs --mode fl with the private critic")
+        cfg.ties = "scheduled"
+        cfg.validate()
     if args.resume and args.out:
         raise InputError("--resume continues a run in its own folder: do not also pass --out")
     if args.eval_episodes is not None and args.eval_episodes < 0:
@@ -118,11 +133,14 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise InputError(str(exc)) from None
         latest = None
         from fedrl.env import make_env
-        env = make_env(cfg.preset, seed=cfg.seed, **cfg.env)
+        env = make_env(cfg.preset, seed=cfg.seed, **cfg.env,
+                       **({"ties": "scheduled"} if cfg.ties == "scheduled" else {}))
         calibrate_with_progress(env, quiet=args.quiet)
         calibration = env.calibration_state()
         (run.root / "calibration.json").write_text(json.dumps(calibration))
         run.write_config(cfg.to_dict(), {"command": sys.argv[1:]})
+    if flower:
+        return _train_flower(args, cfg, run, calibration)
     from fedrl.train.loop import Trainer
 
     trainer = Trainer(cfg, run, calibration=calibration)
@@ -161,6 +179,34 @@ def cmd_train(args: argparse.Namespace) -> int:
         if writer is not None:
             writer.close()
     trainer.close()
+    return _finish(args, cfg, run)
+
+
+def _train_flower(args: argparse.Namespace, cfg, run, calibration: dict) -> int:
+    """The run on Flower's simulation engine (one virtual SuperNode per MG), then the same
+    curves and evaluation as the in-process engine."""
+    from tqdm import tqdm
+
+    from fedrl.flower.simulation import train_flower
+
+    bar = tqdm(total=cfg.rounds, desc=f"training {cfg.preset} on Flower", unit="round",
+               file=sys.stderr, disable=args.quiet, dynamic_ncols=True)
+
+    def on_round(row: dict) -> None:
+        if row.get("mean"):
+            bar.set_postfix_str(_bar_text(row), refresh=False)
+        bar.update(1)
+    try:
+        train_flower(cfg, run, calibration=calibration, on_round=on_round)
+    except RuntimeError as exc:
+        raise InputError(f"--engine flower: {exc}") from None
+    finally:
+        bar.close()
+    return _finish(args, cfg, run)
+
+
+def _finish(args: argparse.Namespace, cfg, run) -> int:
+    """Curves, the final evaluation and the report of a finished run."""
     from fedrl.plots import plot_training_curves
     rows = run.read_metrics()
     plot_training_curves(rows, run.root / "curves.png",
@@ -286,6 +332,14 @@ def add_parsers(sub) -> None:
                          "default); central: MAPPO's centralised critic over every MG's "
                          "observation (not structurally private)")
     tr.add_argument("--seed", type=seed, default=None, help="the run's seed (0)")
+    tr.add_argument("--ties", choices=("coupled", "scheduled"), default=None,
+                    help="coupled: the MGs' tie requests meet every step (default); scheduled: "
+                         "each MG against the tie schedule published for the round (what "
+                         "--engine flower runs)")
+    tr.add_argument("--engine", choices=("inprocess", "flower"), default="inprocess",
+                    help="inprocess: every MG in this process (default); flower: one Flower "
+                         "SuperNode per MG on Flower's simulation engine (needs the flower "
+                         "extra, Python >= 3.11; --mode fl, --ties scheduled)")
     tr.add_argument("--envs", type=int, default=None,
                     help="environment copies stepped in parallel worker processes (default: 2 "
                          "when the machine has 2 cores or more and --episodes is even, else 1); "

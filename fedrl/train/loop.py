@@ -42,6 +42,7 @@ from detection import detection_metrics
 from fedrl.agent.networks import (
     ActionMap,
     ActorCritic,
+    Encoder,
     encoder_vector,
     load_encoder_vector,
 )
@@ -91,6 +92,23 @@ class Client:
     @property
     def act_dim(self) -> int:
         return self.action_map.size
+
+
+def initial_encoder(cfg: TrainConfig, obs_dim: int) -> np.ndarray:
+    """The server's ``Phi^0`` without building any client: the encoder MG 1's model starts
+    with (every model seeds torch with its MG's init stream and builds its encoder first), so
+    a Flower server broadcasts the same first encoder as the in-process trainer (on as many
+    torch threads: the orthogonal initialisation's QR depends on them)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.torch_threads)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(_seed(cfg.seed, STREAM_INIT, 0))
+            enc = Encoder(obs_dim, cfg.hidden, cfg.embed)
+    finally:
+        torch.set_num_threads(threads)
+    return torch.nn.utils.parameters_to_vector(enc.parameters()).detach().numpy() \
+        .astype(np.float32)
 
 
 @dataclass
@@ -373,6 +391,9 @@ class Trainer:
         cfg = self.cfg
         if (schedule is None) != (cfg.ties != "scheduled"):
             raise ValueError("a tie schedule is needed with scheduled ties, and only then")
+        # torch's thread count is the calling thread's: a trainer driven from another thread
+        # (a Flower ClientApp) would otherwise run its policy on more threads, other numbers
+        torch.set_num_threads(cfg.torch_threads)
         t0 = time.perf_counter()
         if cfg.mode == "fl":
             for c in self.clients:

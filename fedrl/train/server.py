@@ -148,6 +148,8 @@ class Server:
                      "upload_norms": [_norm(u) for u in updates],
                      "reports": [{"reward": float(p.reward), "quality": float(p.quality),
                                   "n_samples": float(p.n_samples)} for p in reports]})
+        info["n_rejected"] = len(info["rejected"])
+        info["n_absent"] = len(info["absent"])
         if "error" in diag:
             info["error"] = diag["error"]
         return info
