@@ -122,8 +122,10 @@ def make_client_app(state_root: str | Path = "flower-state", calibration: dict |
     def node(context: Context) -> MicrogridNode:
         mg = node_mg(context)
         folder = context.node_config.get("state-dir")
-        return MicrogridNode(mg, Path(str(folder)) if folder else Path(state_root) / mg,
-                             calibration)
+        cal = calibration
+        if cal is None and context.node_config.get("calibration"):
+            cal = _read_calibration(str(context.node_config["calibration"]))
+        return MicrogridNode(mg, Path(str(folder)) if folder else Path(state_root) / mg, cal)
 
     @app.query("hello")
     def hello(msg: Message, context: Context) -> Message:
@@ -155,6 +157,16 @@ def make_client_app(state_root: str | Path = "flower-state", calibration: dict |
         return Message(RecordDict(), reply_to=msg)
 
     return app
+
+
+_CALIBRATIONS: dict[str, dict] = {}
+
+
+def _read_calibration(path: str) -> dict:
+    """A calibration.json named by the node configuration (read once per process)."""
+    if path not in _CALIBRATIONS:
+        _CALIBRATIONS[path] = json.loads(Path(path).read_text())
+    return _CALIBRATIONS[path]
 
 
 def _obs_dim(n: MicrogridNode, run_uid: str) -> int:

@@ -1,0 +1,131 @@
+"""A real deployment on localhost: a SuperLink and four SuperNodes as subprocesses (free ports,
+``--insecure``), the App bundle of ``deploy/flower`` submitted with ``flwr run``, two rounds.
+Skipped where the ``flower`` extra is absent."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("flwr")
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_port(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if proc.poll() is not None:
+            raise RuntimeError(f"{proc.args[0]} exited with {proc.returncode}")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.2)
+    raise TimeoutError(f"nothing listens on {port}")
+
+
+def test_a_localhost_deployment_of_four_supernodes_trains_two_rounds(tmp_path, calibration30):
+    cal = tmp_path / "calibration.json"
+    cal.write_text(json.dumps(calibration30))
+    train_cfg = tmp_path / "train.toml"
+    train_cfg.write_text("rounds = 2\nepisodes = 1\nenvs = 1\n[env]\nk_steps = 8\n")
+    out = tmp_path / "run"
+    home = tmp_path / "flwr-home"
+    home.mkdir()
+    link = _free_port()
+    (home / "config.toml").write_text(
+        f'[superlink]\ndefault = "local-test"\n\n[superlink.local-test]\n'
+        f'address = "127.0.0.1:{link}"\ninsecure = true\n')
+    env = {**os.environ, "FLWR_TELEMETRY_ENABLED": "0", "FLWR_HOME": str(home),
+           "OMP_NUM_THREADS": "1"}
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    procs: list[subprocess.Popen] = []
+
+    def start(name: str, args: list[str]) -> subprocess.Popen:
+        log = open(logs / f"{name}.log", "w")      # noqa: SIM115 (closed with the process)
+        p = subprocess.Popen([str(BIN / args[0]), *args[1:]], env=env, cwd=tmp_path,
+                             stdout=log, stderr=subprocess.STDOUT)
+        procs.append(p)
+        return p
+
+    try:
+        superlink = start("superlink", ["flower-superlink", "--insecure", "--host",
+                                        "127.0.0.1", "--port", str(link),
+                                        "--database", str(tmp_path / "state.db"),
+                                        "--disable-runtime-dependency-installation"])
+        _wait_port(link, superlink)
+        for i in range(4):
+            mg = f"mg_{i + 1}"
+            state = tmp_path / "nodes" / mg
+            start(mg, ["flower-supernode", "--insecure", "--superlink", f"127.0.0.1:{link}",
+                       "--host", "127.0.0.1", "--port", str(_free_port()),
+                       "--node-config", f"mg='{mg}' state-dir='{state}' calibration='{cal}'"])
+        app = tmp_path / "app"
+        shutil.copytree(ROOT / "deploy" / "flower", app)
+        submit = subprocess.run(
+            [str(BIN / "flwr"), "run", str(app), "local-test", "--run-config",
+             f"out='{out}' train-config='{train_cfg}' client-records='{tmp_path / 'nodes'}'"],
+            env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert submit.returncode == 0, submit.stdout + submit.stderr
+        finals = [tmp_path / "nodes" / f"mg_{i + 1}" for i in range(4)]
+        t0 = time.monotonic()
+        done, ended = False, None
+        while time.monotonic() - t0 < 600:
+            rows = out / "metrics.jsonl"
+            done = rows.exists() and len(rows.read_text().splitlines()) >= 2 and \
+                all(list(f.glob("*/final.pt")) for f in finals)
+            if done:
+                break
+            if superlink.poll() is not None:
+                pytest.fail("the SuperLink exited")
+            if "Finished task" in (logs / "superlink.log").read_text():
+                ended = time.monotonic() if ended is None else ended
+                if time.monotonic() - ended > 10:         # the ServerApp ended, unfinished
+                    break
+            time.sleep(1.0)
+        if not done:
+            shown = subprocess.run([str(BIN / "flwr"), "ls", "local-test"], env=env,
+                                   capture_output=True, text=True, timeout=60).stdout
+            text = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}"
+                             for p in sorted(logs.glob("*.log")))
+            pytest.fail(f"two rounds did not finish\n{shown}\n{text}")
+    finally:
+        for p in procs:                       # only the processes this test started
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [0, 1]
+    for r in rows:
+        agg = r["aggregation"]
+        assert agg["clients"] == ["mg_1", "mg_2", "mg_3", "mg_4"]
+        assert agg["n_rejected"] == agg["n_absent"] == 0 and "error" not in agg
+        assert set(r["clients"]) == {"mg_1", "mg_2", "mg_3", "mg_4"}
+    assert sorted(p.name for p in (out / "checkpoints").glob("round_*.pt")) == \
+        ["round_0001.pt", "round_0002.pt"]
+    assert json.loads((out / "config.json").read_text())["train"]["ties"] == "scheduled"
+    for f in finals:                          # each MG's state and model on its own disk
+        (run_dir,) = [d for d in f.iterdir() if d.is_dir()]
+        assert (run_dir / "state.pt").exists() and (run_dir / "final.pt").exists()
+        assert sorted(p.name for p in (run_dir / "rounds").iterdir()) == \
+            ["0000.json", "0001.json"]
