@@ -4,6 +4,7 @@ every peer comparison runs on exactly the same numbers."""
 
 from __future__ import annotations
 
+import os
 import warnings
 from pathlib import Path
 
@@ -11,6 +12,9 @@ import numpy as np
 import pytest
 
 from gridopt import Case, read_matpower
+
+# Flower's telemetry off in every test (the Flower engine's tests and their subprocesses)
+os.environ["FLWR_TELEMETRY_ENABLED"] = "0"
 
 MATPOWER_DATA = Path(__import__("matpower").__file__).parent / "data"
 

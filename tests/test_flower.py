@@ -19,7 +19,6 @@ from fedrl.train.loop import Trainer, initial_encoder
 from fedrl.train.runfolder import RunFolder
 from fedrl.train.server import tie_schedule
 
-os.environ.setdefault("FLWR_TELEMETRY_ENABLED", "0")
 K = 8
 
 
