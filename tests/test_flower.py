@@ -44,8 +44,8 @@ def _summary(content) -> dict:
             "configs": {n: sorted(rec) for n, rec in content.config_records.items()}}
 
 
-def test_flower_matches_the_in_process_engine_and_sends_only_the_encoder(tmp_path,
-                                                                          calibration30):
+def test_flower_matches_the_in_process_engine_resumes_and_sends_only_the_encoder(
+        tmp_path, calibration30):
     pytest.importorskip("flwr")
     from fedrl.flower import protocol
     from fedrl.flower.simulation import train_flower
@@ -91,7 +91,21 @@ def test_flower_matches_the_in_process_engine_and_sends_only_the_encoder(tmp_pat
         for k in b:
             assert torch.allclose(a[k], b[k], atol=1e-6), k
     for mg in cfg.client_names():               # each MG's own state stays in its folder
-        assert (run.root / "clients" / mg / ckpt["run_uid"] / "state.pt").exists()
+        states = run.root / "clients" / mg / ckpt["run_uid"] / "states"
+        assert sorted(p.name for p in states.iterdir()) == ["0001.pt", "0002.pt"]
+
+    # stopped after round 1 and resumed from the server's checkpoint: the same run
+    stopped = RunFolder(tmp_path / "resumed")
+    stopped.check_fresh()
+    first, _ = train_flower(cfg, stopped, calibration=calibration30, rounds=1)
+    assert len(first) == 1 and not (stopped.final / "model.pt").exists()
+    rest, phi_resumed = train_flower(cfg, stopped, calibration=calibration30, resume=True)
+    assert [r["round"] for r in rest] == [1]
+    assert np.abs(phi_resumed - ref.global_vec).max() <= 1e-6
+    assert [r["round"] for r in stopped.read_metrics()] == [0, 1]
+    assert stopped.read_metrics()[1]["aggregation"]["weights"] == \
+        pytest.approx(disk[1]["aggregation"]["weights"], abs=1e-9)
+    assert (stopped.final / "model.pt").exists()
 
     # on the wire: per round and MG one float32 encoder update and the three claims, nothing
     # else, of the same size whatever the MG's devices (their action sizes differ)
@@ -150,6 +164,8 @@ def test_brfed_train_engine_flower_writes_the_run_folder(tmp_path, capsys):
     report = json.loads(captured.out.strip().splitlines()[-1])
     assert report["rounds"] == 1 and set(report["metrics"]["clients"]) == \
         {"mg_1", "mg_2", "mg_3", "mg_4"}
+    assert main(["train", "--resume", str(out), "--quiet"]) == 2       # the in-process engine
+    assert "--engine flower" in capsys.readouterr().err
     assert main(["train", "--engine", "flower", "--ties", "coupled", "--rounds", "1",
                  "--out", str(tmp_path / "other")]) == 2
     assert "--ties scheduled" in capsys.readouterr().err

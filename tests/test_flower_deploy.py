@@ -126,6 +126,7 @@ def test_a_localhost_deployment_of_four_supernodes_trains_two_rounds(tmp_path, c
     assert json.loads((out / "config.json").read_text())["train"]["ties"] == "scheduled"
     for f in finals:                          # each MG's state and model on its own disk
         (run_dir,) = [d for d in f.iterdir() if d.is_dir()]
-        assert (run_dir / "state.pt").exists() and (run_dir / "final.pt").exists()
+        assert (run_dir / "final.pt").exists()
+        assert sorted(p.name for p in (run_dir / "states").iterdir()) == ["0001.pt", "0002.pt"]
         assert sorted(p.name for p in (run_dir / "rounds").iterdir()) == \
             ["0000.json", "0001.json"]

@@ -92,9 +92,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         from fedrl.flower import FLOWER_HINT, flwr_available
         if not flwr_available():
             raise InputError(FLOWER_HINT)
-        if args.resume:
-            raise InputError("--engine flower does not resume a run yet: start it again, or "
-                             "--resume it with the in-process engine")
         if given.get("ties") == "coupled":
             raise InputError("--engine flower runs --ties scheduled (each MG steps its own "
                              "microgrid against the published tie schedule)")
@@ -119,6 +116,11 @@ def cmd_train(args: argparse.Namespace) -> int:
             latest = run.latest_checkpoint()
         except RunFolderError as exc:
             raise InputError(str(exc)) from None
+        engine = "flower" if latest is not None and latest[1].get("engine") == "flower" \
+            else "inprocess"
+        if latest is not None and engine != args.engine:
+            raise InputError(f"--resume {run.root}: the run was trained with --engine "
+                             f"{engine}; resume it with the same engine")
         cal_path = run.root / "calibration.json"
         if not cal_path.exists():
             raise InputError(f"--resume {run.root}: calibration.json is missing")
@@ -140,7 +142,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         (run.root / "calibration.json").write_text(json.dumps(calibration))
         run.write_config(cfg.to_dict(), {"command": sys.argv[1:]})
     if flower:
-        return _train_flower(args, cfg, run, calibration)
+        return _train_flower(args, cfg, run, calibration, resume=latest is not None)
     from fedrl.train.loop import Trainer
 
     trainer = Trainer(cfg, run, calibration=calibration)
@@ -182,22 +184,30 @@ def cmd_train(args: argparse.Namespace) -> int:
     return _finish(args, cfg, run)
 
 
-def _train_flower(args: argparse.Namespace, cfg, run, calibration: dict) -> int:
-    """The run on Flower's simulation engine (one virtual SuperNode per MG), then the same
-    curves and evaluation as the in-process engine."""
+def _train_flower(args: argparse.Namespace, cfg, run, calibration: dict, resume: bool) -> int:
+    """The run on Flower's simulation engine (one virtual SuperNode per MG; ``resume``: from
+    the run's last checkpoint), then the same curves and evaluation as the in-process
+    engine."""
     from tqdm import tqdm
 
     from fedrl.flower.simulation import train_flower
 
-    bar = tqdm(total=cfg.rounds, desc=f"training {cfg.preset} on Flower", unit="round",
-               file=sys.stderr, disable=args.quiet, dynamic_ncols=True)
+    start = len(run.read_metrics()) if resume else 0
+    bar = tqdm(total=cfg.rounds, initial=start, desc=f"training {cfg.preset} on Flower",
+               unit="round", file=sys.stderr, disable=args.quiet, dynamic_ncols=True)
 
     def on_round(row: dict) -> None:
         if row.get("mean"):
             bar.set_postfix_str(_bar_text(row), refresh=False)
         bar.update(1)
     try:
-        train_flower(cfg, run, calibration=calibration, on_round=on_round)
+        train_flower(cfg, run, calibration=calibration, on_round=on_round, resume=resume)
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"brfed train: interrupted; the finished rounds are checkpointed in {run.root}. "
+              f"Continue with: brfed train --engine flower --resume {run.root}",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
     except RuntimeError as exc:
         raise InputError(f"--engine flower: {exc}") from None
     finally:

@@ -3,10 +3,11 @@
 A node is one MG: its name comes from the node configuration (``mg = "mg_2"``), or, in
 simulation, from its partition id (``partition-id`` 1 is ``mg_2``). What it learns stays in its
 own state folder (``state-dir`` in the node configuration, else ``<state root>/<mg>``):
-``<run>/state.pt`` (its models with the private heads, optimiser, observation and return
-normalisers, reward history; written after every round, so that the node's ClientApp may run
-in any process), ``<run>/rounds/NNNN.json`` (its own detection metrics and PPO statistics of
-every round) and ``<run>/final.pt`` (its deployed model).
+``<run>/states/NNNN.pt`` (its models with the private heads, optimiser, observation and
+return normalisers, reward history after NNNN rounds; written after every round, so that the
+node's ClientApp may run in any process, the last 3 kept for a server that resumes),
+``<run>/rounds/NNNN.json`` (its own detection metrics and PPO statistics of every round) and
+``<run>/final.pt`` (its deployed model).
 
 Every round it loads the server's encoder, steps its own copy of the environment, built for
 its MG only (:class:`fedrl.train.loop.Trainer` with ``agents=(mg,)``), against the tie schedule
@@ -60,18 +61,27 @@ class MicrogridNode:
         path = self.state_dir / "calibration.json"
         return json.loads(path.read_text()) if path.exists() else None
 
+    def _states(self, run_uid: str) -> dict[int, Path]:
+        """The MG's saved states of a run by the rounds they hold."""
+        folder = self.state_dir / run_uid / "states"
+        return {int(p.stem): p for p in folder.glob("*.pt")} if folder.is_dir() else {}
+
     def trainer(self, run_uid: str, cfg: TrainConfig, r: int | None):
-        """The trainer of this MG at the start of round ``r`` (its own state of round
-        ``r - 1`` loaded from disk unless this process already holds it; ``r=None``: its
-        latest state, whatever round it took part in last)."""
+        """The trainer of this MG at the start of round ``r``: the state it saved after round
+        ``r - 1`` (from disk unless this process holds it); if it missed rounds, its latest
+        state before ``r`` (it rejoins with it); ``r=None``: its latest state. A server that
+        resumes from an earlier round gets the MG's state of that round."""
         import torch
 
         from fedrl.train.loop import Trainer
         key = (run_uid, self.mg, str(self.state_dir))
         tr = _TRAINERS.get(key)
-        if tr is not None and r is not None and tr.rounds_done < r:
-            tr.rounds_done = r                  # it missed rounds: it rejoins with its state
-        if tr is not None and r in (None, tr.rounds_done):
+        states = self._states(run_uid)
+        want = max(states, default=0) if r is None else \
+            max((k for k in states if k <= r), default=0)
+        if tr is not None and tr.rounds_done == want:
+            if r is not None:
+                tr.rounds_done = r
             return tr
         if tr is not None:
             tr.close()
@@ -81,25 +91,26 @@ class MicrogridNode:
         if self.calibration is None and not cal.exists():
             self.state_dir.mkdir(parents=True, exist_ok=True)
             atomic_write_text(cal, json.dumps(tr.calibration))
-        path = self.state_dir / run_uid / "state.pt"
-        if path.exists():
-            tr.load_state_dict(torch.load(path, map_location="cpu", weights_only=False))
-        if r is not None and tr.rounds_done < r:
-            tr.rounds_done = r
-        if r is not None and tr.rounds_done != r:
-            raise protocol.ProtocolError(f"{self.mg} holds {tr.rounds_done} rounds of run "
-                                         f"{run_uid}, the server asks for round {r}")
+        if want in states:
+            tr.load_state_dict(torch.load(states[want], map_location="cpu",
+                                          weights_only=False))
+        if r is not None:
+            tr.rounds_done = r                  # (unchanged unless it missed rounds)
         _TRAINERS[key] = tr
         return tr
 
-    def save(self, run_uid: str, tr, r: int, local) -> None:
-        """The MG's state after round ``r`` and its own record of the round."""
+    def save(self, run_uid: str, tr, r: int, local, keep: int = 3) -> None:
+        """The MG's state after round ``r`` (the last ``keep`` kept) and its own record of
+        the round."""
         import torch
         folder = self.state_dir / run_uid
         (folder / "rounds").mkdir(parents=True, exist_ok=True)
+        (folder / "states").mkdir(parents=True, exist_ok=True)
         buf = io.BytesIO()
         torch.save(tr.state_dict(), buf)
-        atomic_write_bytes(folder / "state.pt", buf.getvalue())
+        atomic_write_bytes(folder / "states" / f"{r + 1:04d}.pt", buf.getvalue())
+        for old in sorted(self._states(run_uid))[:-keep]:
+            (folder / "states" / f"{old:04d}.pt").unlink(missing_ok=True)
         record = {"round": r, "per": local.per[self.mg], "ppo": local.ppo.get(self.mg, {}),
                   "env_s": local.env_s, "learn_s": local.learn_s}
         atomic_write_text(folder / "rounds" / f"{r:04d}.json", json.dumps(record))
@@ -131,10 +142,8 @@ def make_client_app(state_root: str | Path = "flower-state", calibration: dict |
     def hello(msg: Message, context: Context) -> Message:
         run_uid, cfg, _ = protocol.read_config(msg.content)
         n = node(context)
-        tr = n.trainer(run_uid, cfg, 0) if not (n.state_dir / run_uid / "state.pt").exists() \
-            else None
-        obs_dim = tr.obs_dim if tr is not None else _obs_dim(n, run_uid)
-        return Message(protocol.identity(n.mg, obs_dim), reply_to=msg)
+        tr = n.trainer(run_uid, cfg, None)
+        return Message(protocol.identity(n.mg, tr.obs_dim), reply_to=msg)
 
     @app.train()
     def train(msg: Message, context: Context) -> Message:
@@ -168,12 +177,3 @@ def _read_calibration(path: str) -> dict:
         _CALIBRATIONS[path] = json.loads(Path(path).read_text())
     return _CALIBRATIONS[path]
 
-
-def _obs_dim(n: MicrogridNode, run_uid: str) -> int:
-    """The encoder input size of a node's saved state (the first layer's width)."""
-    import torch
-    state = torch.load(n.state_dir / run_uid / "state.pt", map_location="cpu",
-                       weights_only=False)
-    first = next(v for k, v in state["clients"][0]["model"].items()
-                 if k.startswith("encoder.") and k.endswith("weight"))
-    return int(first.shape[1])

@@ -44,18 +44,29 @@ class BrFedStrategy(Strategy):
     """The run's server: which node is which MG, ``Phi^r`` and the run folder.
 
     ``tap(mg, content)`` sees every reply's content as it arrived (a test of what leaves a
-    client). ``on_round(row)`` is called with every metrics row."""
+    client). ``on_round(row)`` is called with every metrics row. ``resume`` is a checkpoint of
+    this strategy (:meth:`state_dict`): the run continues after its last round, with its run
+    id (the MGs find their states of that round). ``rounds`` stops after that many more
+    rounds, without the final step (as ``Trainer.train(rounds)``)."""
 
     def __init__(self, cfg: TrainConfig, run: RunFolder | None = None, *,
                  run_uid: str | None = None, client_records: str | Path | None = None,
                  round_timeout: float = 3600.0, min_clients: int | None = None,
-                 tap: Tap | None = None, on_round: Callable[[dict], None] | None = None) -> None:
+                 tap: Tap | None = None, on_round: Callable[[dict], None] | None = None,
+                 resume: dict | None = None, rounds: int | None = None) -> None:
         if cfg.mode != "fl" or cfg.ties != "scheduled" or cfg.critic != "private":
             raise ValueError("the Flower engine runs mode fl with ties scheduled and the "
                              "private critic (each MG steps its own microgrid)")
+        if resume is not None and (resume.get("engine") != "flower" or
+                                   TrainConfig.from_dict(resume["config"]).key() != cfg.key()):
+            raise ValueError("resume needs a checkpoint of a Flower run of this configuration")
         self.cfg = cfg
         self.run = run
-        self.run_uid = run_uid or uuid.uuid4().hex[:12]
+        self.resume = resume
+        self.done = 0 if resume is None else int(resume["rounds_done"])
+        self.limit = rounds
+        self.run_uid = resume["run_uid"] if resume is not None else \
+            (run_uid or uuid.uuid4().hex[:12])
         self.client_records = None if client_records is None else Path(client_records)
         self.round_timeout = float(round_timeout)
         self.min_clients = len(cfg.client_names()) if min_clients is None else int(min_clients)
@@ -100,7 +111,9 @@ class BrFedStrategy(Strategy):
             raise RuntimeError(f"the MGs build encoders of different input sizes: {dims}")
         phi0 = initial_encoder(self.cfg, next(iter(dims.values())))
         self.server = Server(self.cfg, phi0)
-        return phi0
+        if self.resume is not None:
+            self.server.load_state_dict(self.resume)
+        return self.server.global_vec.copy()
 
     def _order(self) -> list[tuple[int, str]]:
         names = self.cfg.client_names()
@@ -110,7 +123,7 @@ class BrFedStrategy(Strategy):
     def configure_train(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord,
                         grid: Grid) -> Iterable[Message]:
         """Round ``server_round - 1``'s ``Phi^r`` and tie schedule to every MG."""
-        r = server_round - 1
+        r = self.done + server_round - 1
         self._t0 = time.perf_counter()
         content = protocol.broadcast(self.cfg, self.run_uid, r, self.server.global_vec,
                                      tie_schedule(self.cfg, r))
@@ -120,7 +133,7 @@ class BrFedStrategy(Strategy):
     def aggregate_train(self, server_round: int, replies: Iterable[Message]
                         ) -> tuple[ArrayRecord | None, MetricRecord | None]:
         """The round's uploads to :meth:`Server.federate`; the metrics row and checkpoint."""
-        cfg, r = self.cfg, server_round - 1
+        cfg, r = self.cfg, self.done + server_round - 1
         got: dict[str, Message] = {}
         for rep in replies:
             mg = self.nodes.get(rep.metadata.src_node_id)
@@ -199,11 +212,20 @@ class BrFedStrategy(Strategy):
 
     # ------------------------------------------------------------------ the run
     def execute(self, grid: Grid) -> np.ndarray:
-        """The whole run on ``grid``: meet the MGs, the rounds, the final encoder to every MG
-        (each writes its deployed model on its own disk). Returns ``Phi^R``."""
-        phi0 = self.meet(grid)
-        self.start(grid, ArrayRecord({protocol.ENCODER: _array(phi0)}),
-                   num_rounds=self.cfg.rounds, timeout=self.round_timeout)
+        """The run on ``grid``: meet the MGs, the rounds still to do, and after the last one
+        the final encoder to every MG (each writes its deployed model on its own disk).
+        Returns the server's encoder."""
+        phi = self.meet(grid)
+        todo = self.cfg.rounds - self.done
+        if self.limit is not None:
+            todo = min(todo, self.limit)
+        if self.run is not None and self.resume is not None:
+            self.run.truncate_metrics(self.done)    # the rows after the checkpoint go
+        if todo > 0:
+            self.start(grid, ArrayRecord({protocol.ENCODER: _array(phi)}), num_rounds=todo,
+                       timeout=self.round_timeout)
+        if self.done + todo < self.cfg.rounds:
+            return self.server.global_vec.copy()
         content = protocol.final(self.cfg, self.run_uid, self.cfg.rounds,
                                  self.server.global_vec)
         grid.send_and_receive([Message(content, dst_node_id=node, message_type=protocol.FINAL)

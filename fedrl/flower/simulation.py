@@ -25,13 +25,15 @@ def train_flower(cfg: TrainConfig, run: RunFolder | None, *, calibration: dict |
                  state_root: str | Path | None = None,
                  on_round: Callable[[dict], None] | None = None, tap=None,
                  mods: Sequence = (), num_cpus: int | None = None,
-                 round_timeout: float = 3600.0, min_clients: int | None = None
+                 round_timeout: float = 3600.0, min_clients: int | None = None,
+                 resume: bool = False, rounds: int | None = None
                  ) -> tuple[list[dict], np.ndarray]:
     """Train ``cfg`` on Flower's simulation engine. ``state_root`` holds the MGs' own folders
     (default ``<run>/clients``); ``mods`` are Flower client mods around every ClientApp
     (fault drills); ``tap`` sees every upload as the server received it; a round completes
-    when at least ``min_clients`` MGs upload (default: all). Returns the metrics rows and
-    ``Phi^R``."""
+    when at least ``min_clients`` MGs upload (default: all). ``resume`` continues the run of
+    ``run`` from its last checkpoint; ``rounds`` stops after that many more rounds (no final
+    model yet). Returns this call's metrics rows and the server's encoder."""
     os.environ.setdefault("FLWR_TELEMETRY_ENABLED", "0")
     from flwr.simulation import run_simulation
 
@@ -43,8 +45,17 @@ def train_flower(cfg: TrainConfig, run: RunFolder | None, *, calibration: dict |
             raise ValueError("a run without a folder needs a state_root for the MGs' states")
         state_root = run.root / "clients"
     state_root = Path(state_root)
+    state = None
+    if resume:
+        latest = None if run is None else run.latest_checkpoint()
+        if latest is None:
+            raise ValueError("nothing to resume: the run folder has no checkpoint")
+        state = latest[1]
     strategy = BrFedStrategy(cfg, run, client_records=state_root, tap=tap, on_round=on_round,
-                             round_timeout=round_timeout, min_clients=min_clients)
+                             round_timeout=round_timeout, min_clients=min_clients,
+                             resume=state, rounds=rounds)
+    todo = cfg.rounds - strategy.done if rounds is None else \
+        min(rounds, cfg.rounds - strategy.done)
     client_app = make_client_app(state_root, calibration, mods)
     cpus = num_cpus or max(1, os.cpu_count() or 1)
     run_simulation(make_server_app(strategy), client_app,
@@ -52,11 +63,11 @@ def train_flower(cfg: TrainConfig, run: RunFolder | None, *, calibration: dict |
                    backend_config={"client_resources": {"num_cpus": cpus, "num_gpus": 0.0},
                                    "init_args": {"num_cpus": cpus, "num_gpus": 0,
                                                  "include_dashboard": False}})
-    if len(strategy.rows) != cfg.rounds or strategy.server is None:
-        raise RuntimeError(f"the Flower run stopped after {len(strategy.rows)} of "
-                           f"{cfg.rounds} rounds (see Flower's log above)")
+    if len(strategy.rows) != todo or strategy.server is None:
+        raise RuntimeError(f"the Flower run stopped after {len(strategy.rows)} of the "
+                           f"{todo} rounds asked for (see Flower's log above)")
     phi = strategy.server.global_vec.copy()
-    if run is not None:
+    if run is not None and strategy.done + todo == cfg.rounds:
         run.save_final(assemble_final(state_root, strategy.run_uid, cfg.client_names()))
     return strategy.rows, phi
 
