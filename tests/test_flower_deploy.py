@@ -4,6 +4,7 @@ Skipped where the ``flower`` extra is absent."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -39,6 +40,24 @@ def _wait_port(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> None
     raise TimeoutError(f"nothing listens on {port}")
 
 
+def _spawned(ports: list[int]) -> list[int]:
+    """The Flower processes the SuperLink and SuperNodes spawned for this test (a ServerApp,
+    ClientApps, SuperExecs in their own sessions): those whose command line names one of the
+    test's own free ports."""
+    marks = [f"127.0.0.1:{p}".encode() for p in ports]
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit() or int(proc.name) == os.getpid():
+            continue
+        try:
+            cmd = (proc / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if (b"flwr" in cmd or b"flower" in cmd) and any(m in cmd for m in marks):
+            found.append(int(proc.name))
+    return found
+
+
 def test_a_localhost_deployment_of_four_supernodes_trains_two_rounds(tmp_path, calibration30):
     cal = tmp_path / "calibration.json"
     cal.write_text(json.dumps(calibration30))
@@ -56,6 +75,7 @@ def test_a_localhost_deployment_of_four_supernodes_trains_two_rounds(tmp_path, c
     logs = tmp_path / "logs"
     logs.mkdir()
     procs: list[subprocess.Popen] = []
+    ports = [link]
 
     def start(name: str, args: list[str]) -> subprocess.Popen:
         log = open(logs / f"{name}.log", "w")      # noqa: SIM115 (closed with the process)
@@ -73,8 +93,9 @@ def test_a_localhost_deployment_of_four_supernodes_trains_two_rounds(tmp_path, c
         for i in range(4):
             mg = f"mg_{i + 1}"
             state = tmp_path / "nodes" / mg
+            ports.append(_free_port())
             start(mg, ["flower-supernode", "--insecure", "--superlink", f"127.0.0.1:{link}",
-                       "--host", "127.0.0.1", "--port", str(_free_port()),
+                       "--host", "127.0.0.1", "--port", str(ports[-1]),
                        "--node-config", f"mg='{mg}' state-dir='{state}' calibration='{cal}'"])
         app = tmp_path / "app"
         shutil.copytree(ROOT / "deploy" / "flower", app)
@@ -99,6 +120,9 @@ def test_a_localhost_deployment_of_four_supernodes_trains_two_rounds(tmp_path, c
                 if time.monotonic() - ended > 10:         # the ServerApp ended, unfinished
                     break
             time.sleep(1.0)
+        while done and time.monotonic() - t0 < 660 and \
+                "Finished task" not in (logs / "superlink.log").read_text():
+            time.sleep(0.5)                   # the ServerApp's last steps, then it ends
         if not done:
             shown = subprocess.run([str(BIN / "flwr"), "ls", "local-test"], env=env,
                                    capture_output=True, text=True, timeout=60).stdout
@@ -114,6 +138,9 @@ def test_a_localhost_deployment_of_four_supernodes_trains_two_rounds(tmp_path, c
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+        for pid in _spawned(ports):           # what Flower spawned and left behind
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, 9)
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0, 1]
     for r in rows:
