@@ -119,7 +119,8 @@ def test_maximal_mtd_exposes_it_as_the_noncentral_chi2_law_says(stealth_runs):
     p = np.mean(theory)
     assert abs(np.mean(fired) - p) < 4 * np.sqrt(p * (1 - p) / n) + 0.01
     # the environment reports the same law per step (what evaluation averages as certified_pd)
-    reported = [r["mg"][m.mg.name]["attack"]["certified_pd"] for r in mtd for m in env.mgs
+    reported = [float(env.certified_pd(m.mg.name, r["mg"][m.mg.name]["attack"]["residual_rise"]))
+                for r in mtd for m in env.mgs
                 if r["mg"][m.mg.name]["attack"]["active"]
                 and r["mg"][m.mg.name]["attack"]["residual_rise"] > 0]
     np.testing.assert_allclose(reported, theory, rtol=1e-12)
@@ -133,9 +134,10 @@ def test_without_mtd_the_certified_detection_probability_is_the_false_alarm_rate
             x = r["mg"][m.mg.name]
             if x["attack"]["active"]:
                 alpha = ncx2.sf(m.detector.thresholds["chi2"], m.meter.m - m.meter.n, 1e-300)
-                assert x["attack"]["certified_pd"] == pytest.approx(alpha, abs=1e-6)
+                got = float(env.certified_pd(m.mg.name, x["attack"]["residual_rise"]))
+                assert got == pytest.approx(alpha, abs=1e-6)
             else:
-                assert x["attack"]["certified_pd"] == 0.0
+                assert x["attack"]["residual_rise"] == 0.0
 
 
 def test_islanding_cuts_the_tie_path_and_the_settlement(attacked30):

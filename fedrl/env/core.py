@@ -752,9 +752,7 @@ class MicrogridClusterEnv(ParallelEnv):
                                   "kind": burst.kind if burst.active else None,
                                   "burst_id": burst.burst_id if burst.active else -1,
                                   "gamma": float(r["gamma"]), "tie_mw": float(r["tie_mw"]),
-                                  "residual_rise": float(r["residual_rise"]),
-                                  "certified_pd": self._certified_pd(m, r) if attack_on
-                                  else 0.0},
+                                  "residual_rise": float(r["residual_rise"])},
             "detector": {"flag": bool(verdict.flag), "votes": verdict.votes,
                          "score": float(verdict.score), "stats": verdict.stats},
             "cost": cost, "reference_cost": ref, "delta_cost": delta, "shed_mw": shed,
@@ -771,17 +769,6 @@ class MicrogridClusterEnv(ParallelEnv):
             "mtd_effort": psi, "reward_terms": terms,
         }
         return reward, info
-
-    @staticmethod
-    def _certified_pd(m: _MG, r: dict) -> float:
-        """The chi-squared test's exact probability of flagging this attacked step: the WLS
-        residual is ``chi2(m - n, lambda)`` with ``lambda`` the attack's residual rise under
-        the present D-FACTS set-points, against the detector's threshold (the residual
-        audit's number, step by step; ``alpha`` where the attack lies in ``Col(H)``)."""
-        thr = m.detector.thresholds.get("chi2") if m.detector.thresholds else None
-        if thr is None:        # a detector without the residual test: its law's 99th point
-            thr = chi2_threshold(m.estimator.dof, 1.0 - m.detector.config.percentile / 100.0)
-        return float(detection_probability(r["residual_rise"], m.estimator.dof, thr))
 
     def _observe(self, i: int, m: _MG, r: dict, step: int) -> np.ndarray:
         res, ac = r["res"], r["ac"]
@@ -807,6 +794,19 @@ class MicrogridClusterEnv(ParallelEnv):
                         losses_mw=info["losses_mw"])
 
     # ------------------------------------------------------------------ reporting
+    def certified_pd(self, agent: str, residual_rise) -> np.ndarray:
+        """The chi-squared test's exact probability of flagging attacked steps of ``agent``
+        whose residual rise (``info["attack"]["residual_rise"]``) is ``residual_rise``: the
+        WLS residual is ``chi2(m - n, lambda)`` with ``lambda`` the rise under the D-FACTS
+        set-points of the step, against the detector's threshold (the residual audit's
+        number, step by step; ``alpha`` where the attack lies in ``Col(H)``). Computed on
+        demand from the log, not in the step, which never needs it."""
+        m = self.mgs[self.possible_agents.index(agent)]
+        thr = m.detector.thresholds.get("chi2") if m.detector.thresholds else None
+        if thr is None:        # a detector without the residual test: its law's 99th point
+            thr = chi2_threshold(m.estimator.dof, 1.0 - m.detector.config.percentile / 100.0)
+        return detection_probability(np.asarray(residual_rise, float), m.estimator.dof, thr)
+
     def islanding_statistics(self) -> dict:
         """``tab:island_real`` over every episode since the environment was built (or since
         :meth:`reset_islanding_statistics`), events still open counted up to now."""

@@ -485,18 +485,6 @@ def byzantine(store: RunStore, s: Settings, out: Path) -> dict:
 
 
 # --------------------------------------------------------------------------- islanding
-_PER_EVENT = ("attack_triggered_fraction", "mean_duration", "median_duration",
-              "neighbour_co_island_rate", "neighbour_vm_min", "neighbour_cost_shift")
-
-
-def _island_stat(st: dict, key: str) -> float | None:
-    """A run's islanding figure; per-event figures of a run without events are undefined
-    (skipped by the mean over seeds rather than averaged in as zeros)."""
-    if key in _PER_EVENT and not st.get("events"):
-        return None
-    return st.get(key)
-
-
 def islanding(store: RunStore, s: Settings, out: Path) -> dict:
     res: dict = {}
     keys = (("events", "closed events"), ("open_events", "events open at the end"),
@@ -527,8 +515,7 @@ def islanding(store: RunStore, s: Settings, out: Path) -> dict:
                                     episodes=s.episodes)["policies"]["trained"]
                    for seed in range(s.seeds)] for m in ("local", "fl")}
         for m in ("local", "fl"):
-            res[p][m] = {k: mean_std(_island_stat(e["islanding"], k) for e in evs[m])
-                         for k, _ in keys}
+            res[p][m] = {k: mean_std(e["islanding"].get(k) for e in evs[m]) for k, _ in keys}
         per = {}
         names = list(evs["fl"][0]["per_mg"])
         for a in names:

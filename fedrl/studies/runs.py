@@ -22,7 +22,7 @@ from fedrl.train.config import TrainConfig
 from fedrl.train.runfolder import RunFolder, RunFolderError, atomic_write_text
 
 # bumped when evaluation results gain or change a field: older cached evaluations are redone
-EVAL_VERSION = 2
+EVAL_VERSION = 3          # 3: islanding figures of no events are NaN, not 0
 Progress = Callable[[str, int], None]       # (what, units done since the last call)
 
 

@@ -89,6 +89,11 @@ def _policy_summary(log: list[dict], env, episodes: int) -> dict:
     agents = list(env.possible_agents)
     s = summarize(log, agents, env.cluster.dt_h)
     out = {}
+    # the residual test's exact detection probability of each stealthy step under the
+    # D-FACTS set-points the policy chose (chi-squared law of the residual; the audit)
+    pds = {a: env.certified_pd(a, [r["mg"][a]["attack"]["residual_rise"] for r in log
+                                   if r["mg"][a]["attack"]["kind"] == "stealthy"])
+           for a in agents}
     for who in agents + ["mean"]:
         m = s[who]
         ref = [r["mg"][a]["reference_cost"] for r in log
@@ -98,12 +103,8 @@ def _policy_summary(log: list[dict], env, episodes: int) -> dict:
         row["mean_fpr"] = m["fpr"]
         row["delta_cost_pct"] = 100.0 * m["mean_delta_cost"] / ref_mean if ref_mean else 0.0
         row["shed_mwh"] = m["shed_mwh"] / episodes
-        # the residual test's exact detection probability of each stealthy step under the
-        # D-FACTS set-points the policy chose (chi-squared law of the residual; the audit)
-        pd = [r["mg"][a]["attack"]["certified_pd"] for r in log
-              for a in (agents if who == "mean" else [who])
-              if r["mg"][a]["attack"]["kind"] == "stealthy"]
-        row["certified_pd"] = float(np.mean(pd)) if pd else float("nan")
+        pd = np.concatenate([pds[a] for a in (agents if who == "mean" else [who])])
+        row["certified_pd"] = float(pd.mean()) if pd.size else float("nan")
         out[who] = row
     return out
 
