@@ -48,6 +48,13 @@ ALL_TESTS = PAPER_TESTS + ("chi2", "kalman")
 _LOGIT_001 = float(np.log(99.0))      # sigmoid(-4.595) = 0.01
 
 
+DECISION_FIELDS = ("tau_vote", "solo")   # how frozen votes combine: no recalibration needed
+
+
+def _as_tuple(v):
+    return tuple(v) if isinstance(v, list | tuple) else v
+
+
 @dataclass
 class DetectorConfig:
     """Detector settings; the defaults are the paper's (99th percentile, 2 of 4 votes)."""
@@ -320,11 +327,25 @@ class MultiStatDetector:
         return d
 
     @classmethod
-    def from_state_dict(cls, d: dict) -> MultiStatDetector:
+    def from_state_dict(cls, d: dict, config: DetectorConfig | None = None) -> MultiStatDetector:
+        """The detector ``state_dict`` saved. With ``config``, its decision rule (``tau_vote``,
+        ``solo``: how the frozen tests' votes combine, which needs no recalibration) replaces
+        the saved one; every other field must equal the calibrated one (a different percentile
+        or test set needs a new calibration, so it is refused rather than silently ignored)."""
         cfg = dict(d["config"])
         cfg["tests"] = tuple(cfg["tests"])
         cfg["solo"] = tuple(cfg.get("solo", ()))
         cfg["ae_hidden"] = tuple(cfg["ae_hidden"])
+        if config is not None:
+            want = asdict(config)
+            differ = sorted(k for k in cfg if k not in DECISION_FIELDS
+                            and _as_tuple(want.get(k)) != _as_tuple(cfg[k]))
+            if differ:
+                raise CalibrationError(
+                    f"the calibration was made with other detector settings ({', '.join(differ)}"
+                    "): recalibrate; only the decision rule (tau_vote, solo) can change")
+            cfg.update({k: _as_tuple(want[k]) if k == "solo" else want[k]
+                        for k in DECISION_FIELDS})
         det = cls(int(d["m"]), DetectorConfig(**cfg))
         det.mu, det.scale = np.array(d["mu"]), np.array(d["scale"])
         det.mu_norm, det.maha_mean, det.maha_std = d["mu_norm"], d["maha_mean"], d["maha_std"]

@@ -195,3 +195,28 @@ def test_a_solo_test_raises_the_flag_alone_and_the_score_counts_it():
     restored = MultiStatDetector.from_state_dict(det.state_dict())
     assert restored.config.solo == ("chi2",)
     assert restored.step(z, J=10 * det.thresholds["chi2"]).flag
+
+
+def test_a_restored_detector_takes_a_new_decision_rule_and_refuses_other_settings():
+    """A sensitivity level that changes the vote threshold reuses the frozen thresholds with
+    the new rule; a setting that needs recalibration (the percentile) is refused, never
+    silently ignored."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(5)
+    Z = 1 + 0.01 * rng.normal(size=(300, 40))
+    J = rng.chisquare(20, 300)
+    cfg = DetectorConfig(tests=("magnitude", "mahalanobis", "chi2"), tau_vote=2)
+    det = MultiStatDetector(Z.shape[1], cfg)
+    det.calibrate(Z, J=J)
+    state = det.state_dict()
+    one = MultiStatDetector.from_state_dict(state, replace(cfg, tau_vote=1))
+    assert one.config.tau_vote == 1 and one.thresholds == det.thresholds
+    z, big_j = Z[0], 10 * det.thresholds["chi2"]           # the residual test's vote only
+    votes = det.step(z, J=big_j)
+    assert votes.n_votes == 1 and not votes.flag
+    assert one.step(z, J=big_j).flag
+    solo = MultiStatDetector.from_state_dict(state, replace(cfg, solo=("chi2",)))
+    assert solo.config.solo == ("chi2",)
+    with pytest.raises(CalibrationError, match="percentile"):
+        MultiStatDetector.from_state_dict(state, replace(cfg, percentile=95.0))

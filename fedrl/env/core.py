@@ -410,7 +410,7 @@ class MicrogridClusterEnv(ParallelEnv):
         for m in self.mgs:
             if m.mg.name not in dets:
                 raise ValueError(f"calibration has no detector for {m.mg.name}")
-            m.detector = MultiStatDetector.from_state_dict(dets[m.mg.name])
+            m.detector = MultiStatDetector.from_state_dict(dets[m.mg.name], self.config.detector)
             if m.detector.m != m.meter.m:
                 raise ValueError(f"calibration of {m.mg.name} is for {m.detector.m} channels, "
                                  f"the meter has {m.meter.m}")

@@ -12,6 +12,7 @@ in the learner share it.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from collections.abc import Callable
@@ -26,8 +27,17 @@ EVAL_VERSION = 3          # 3: islanding figures of no events are NaN, not 0
 Progress = Callable[[str, int], None]       # (what, units done since the last call)
 
 
+def _jsonable(obj):
+    """JSON for what a spec or a result may hold besides plain values: settings dataclasses
+    (a sensitivity level's ``DetectorConfig``) as their fields, numpy scalars as numbers."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    return float(obj)
+
+
 def _hash(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=_jsonable).encode()
+                          ).hexdigest()[:12]
 
 
 @dataclass
@@ -161,5 +171,5 @@ class RunStore:
                           progress=(lambda _: self.progress("policy", 1))
                           if self.progress is not None else None)
         path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(path, json.dumps({"spec": spec, "result": result}, default=float))
+        atomic_write_text(path, json.dumps({"spec": spec, "result": result}, default=_jsonable))
         return result
