@@ -175,7 +175,8 @@ def main() -> None:
                       "train_s": [r["timing"]["train_s"] for r in runs]}}
     speed = {"ieee30_train_s": [r["timing"]["train_s"] for r in runs], "target_ieee30_s": 300}
     if args.speed_118:
-        big = [one_run("ieee118", s, args.rounds, args.eval_episodes)
+        big = [stored_run(args.root, "ieee118", s, args.rounds, args.eval_episodes)
+               if args.root else one_run("ieee118", s, args.rounds, args.eval_episodes)
                for s in range(args.speed_118)]
         out["ieee118"] = {"summary": summarise(big), "runs": big}
         speed["ieee118_train_s"] = [r["timing"]["train_s"] for r in big]
