@@ -21,9 +21,11 @@ def plot_opf(case, result, path: str | Path) -> Path:
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6.5), constrained_layout=True)
     buses = case.bus_numbers
     x = np.arange(buses.size)
-    lo, hi = ac.v_band
+    lo, hi = ac.vmin_limit, ac.vmax_limit
     bad = (ac.vm < lo) | (ac.vm > hi)
-    ax1.axhspan(lo, hi, color="tab:green", alpha=0.08, label=f"band [{lo}, {hi}] p.u.")
+    top = np.where(np.isfinite(hi), hi, np.nanmax(np.r_[ac.vm, lo]) + 0.05)
+    ax1.fill_between(x, lo, top, step="mid", color="tab:green", alpha=0.08,
+                     label=ac.describe_voltage_limits())
     ax1.plot(x, ac.vm, "o-", ms=3, lw=1, color="tab:blue", label="AC check |V|")
     if result.vm is not None:
         ax1.plot(x, result.vm, "x", ms=4, color="tab:orange", label="SOCP sqrt(w)")

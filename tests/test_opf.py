@@ -237,6 +237,32 @@ def test_ac_check_reports_voltages_loadings_losses_and_violations():
     assert not bad.converged and bad.mismatch > 1e-8
 
 
+def test_voltage_limits_are_the_case_buses_own_unless_a_band_is_given():
+    """Per-bus VMIN/VMAX in the AC check (a scalar band cannot hold case30's 1.05 and 1.1
+    p.u. upper limits), one band on every bus with ``v_band``, which the SOCP obeys too."""
+    case = load_case("case30")
+    case.bus[4, idx.VMAX] = 0.97            # bus 5 (at 0.98 p.u.): over its own limit
+    case.bus[6, idx.VMIN] = 1.05            # bus 7: under its own limit
+    ac = DCOPF(case).solve().ac_check
+    assert ac.v_band is None
+    np.testing.assert_array_equal(ac.vmax_limit, case.bus[:, idx.VMAX])
+    found = {(v.kind, v.element): v.limit for v in ac.violations if v.kind != "overload"}
+    assert found[("voltage_high", "bus 5")] == 0.97 and found[("voltage_low", "bus 7")] == 1.05
+    vm = ac.vm
+    expected = {f"bus {b}" for b in case.bus_numbers[(vm < case.bus[:, idx.VMIN])
+                                                      | (vm > case.bus[:, idx.VMAX])]}
+    assert {e for _, e in found} == expected
+    band = DCOPF(case, v_band=(0.9, 1.2)).solve().ac_check
+    assert band.v_band == (0.9, 1.2) and not [v for v in band.violations
+                                              if v.kind.startswith("voltage")]
+    # the SOCP's w bounds follow the band as well
+    tight = SOCPOPF(load_case("case30"), v_band=(0.98, 1.02)).solve()
+    assert tight.vm.min() >= 0.98 - 1e-4 and tight.vm.max() <= 1.02 + 1e-4
+    for bad in ((1.1, 0.9), (0.0, 1.0), (0.9, float("inf")), (0.9,), "x"):
+        with pytest.raises(NetworkError, match="v_band"):
+            DCOPF(case, v_band=bad)
+
+
 def test_socp_ac_check_uses_its_voltages_and_closes_the_gap():
     case = load_case("case118")
     socp, dc = SOCPOPF(case).solve().ac_check, DCOPF(case).solve().ac_check

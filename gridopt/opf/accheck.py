@@ -11,6 +11,9 @@ The loads and the export can be overridden: an operator dispatches on the loads 
 and ``pd_mw``, ``qd_mvar`` (the loads actually served, shedding already applied) and
 ``export_mw`` (the tie exchange that actually flows) then give the physics of that dispatch —
 the slack covering whatever the belief got wrong.
+
+Voltage limits are per bus: the case's ``VMIN``/``VMAX`` (case30's differ between buses, 1.05
+and 1.1 p.u. upper limits), or one band on every bus when the OPF was built with ``v_band``.
 """
 
 from __future__ import annotations
@@ -80,14 +83,14 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
                    ref_gen=ref_gen, tol=tol, max_iter=max_iter, v0=v0)
     loading = out.loading_pct(net.case)
     loading[opf.out_of_service_rows] = np.nan
-    lo, hi = opf.v_band
+    vmin, vmax = opf.vmin, opf.vmax           # per bus: the case's VMIN/VMAX or the v_band
     live = net.types != idx.NONE
     vm = out.vm
     bus_no = net.case.bus_numbers
-    violations = [Violation("voltage_low", f"bus {bus_no[i]}", float(vm[i]), lo)
-                  for i in np.flatnonzero(live & (vm < lo))]
-    violations += [Violation("voltage_high", f"bus {bus_no[i]}", float(vm[i]), hi)
-                   for i in np.flatnonzero(live & (vm > hi))]
+    violations = [Violation("voltage_low", f"bus {bus_no[i]}", float(vm[i]), float(vmin[i]))
+                  for i in np.flatnonzero(live & (vm < vmin))]
+    violations += [Violation("voltage_high", f"bus {bus_no[i]}", float(vm[i]), float(vmax[i]))
+                   for i in np.flatnonzero(live & (vm > vmax))]
     violations += [Violation("overload", f"branch {r + 1}", float(loading[r]), 100.0)
                    for r in np.flatnonzero(np.nan_to_num(loading) > 100.0)]
     slack_bus = int(np.flatnonzero(bus_no == out.slack_bus)[0])
@@ -102,4 +105,5 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
                    max_loading_pct=float(np.nanmax(loading)) if np.isfinite(loading).any()
                    else float("nan"),
                    losses_mw=out.losses_mw, slack_bus=out.slack_bus, slack_pg_mw=slack_pg,
-                   slack_shift_mw=shift, v_band=(lo, hi), violations=violations)
+                   slack_shift_mw=shift, v_band=opf.v_band, vmin_limit=vmin, vmax_limit=vmax,
+                   violations=violations)

@@ -165,9 +165,13 @@ class OPFModel:
                  bes: Sequence[BESUnit] = (), boundary_bus: int | None = None,
                  upstream_gens: Sequence[int] | str | None = "ref", dt_h: float = 0.5,
                  voll: float | None = None, solver: str | None = None,
-                 solver_settings: Mapping | None = None, v_band: tuple[float, float] = (0.94, 1.06),
+                 solver_settings: Mapping | None = None,
+                 v_band: tuple[float, float] | None = None,
                  memory_limit_gib: float | None = None) -> None:
-        """``memory_limit_gib`` overrides the build-memory limit
+        """``v_band`` ``(lo, hi)`` p.u. is one voltage band for every bus (the SOCP's bounds on
+        ``w`` and the AC check's limits); ``None`` (the default) takes each bus's ``VMIN`` and
+        ``VMAX`` from the case, as MATPOWER's OPF does (``VMAX = Inf``: no upper limit).
+        ``memory_limit_gib`` overrides the build-memory limit
         (:data:`gridopt.opf.compiled.MEMORY_LIMIT_GIB`, env ``GRIDOPT_OPF_MEMORY_GIB``): a
         build estimated above it raises :class:`~gridopt.errors.OPFTooLargeError`."""
         self.net = case if isinstance(case, Network) else Network(case)
@@ -177,7 +181,8 @@ class OPFModel:
         self.dt_h = float(dt_h)
         if not (np.isfinite(self.dt_h) and self.dt_h > 0):
             raise NetworkError(f"dt_h must be a positive number of hours, got {dt_h!r}")
-        self.v_band = v_band
+        self.v_band = _checked_band(v_band)
+        self.vmin, self.vmax = voltage_limits(self.case, self.v_band)
         self.dfacts = [d if isinstance(d, DFactsLine) else DFactsLine(int(d)) for d in dfacts]
         self.dfacts_pos = net.branch_positions([d.row - 1 for d in self.dfacts]) \
             if self.dfacts else np.zeros(0, np.int64)
@@ -644,6 +649,30 @@ class OPFModel:
 
     def _network_result(self, out: SolveOutcome, res: OPFResult) -> None:
         raise NotImplementedError
+
+
+def _checked_band(v_band: tuple[float, float] | None) -> tuple[float, float] | None:
+    """``(lo, hi)`` as floats with ``0 < lo < hi`` finite, or None; NetworkError otherwise."""
+    if v_band is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in v_band)
+    except (TypeError, ValueError):
+        raise NetworkError(f"v_band must be a pair (lo, hi) of voltages in p.u., got "
+                           f"{v_band!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 < lo < hi):
+        raise NetworkError(f"v_band ({lo:g}, {hi:g}) must satisfy 0 < lo < hi, both finite (p.u.)")
+    return lo, hi
+
+
+def voltage_limits(case: Case, v_band: tuple[float, float] | None = None,
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-bus voltage limits in p.u. (case bus order): the case's ``VMIN``/``VMAX`` columns,
+    or ``v_band`` on every bus when given. ``VMAX = Inf`` stays Inf (no upper limit)."""
+    n = case.n_bus
+    if v_band is not None:
+        return np.full(n, float(v_band[0])), np.full(n, float(v_band[1]))
+    return case.bus[:, idx.VMIN].astype(float).copy(), case.bus[:, idx.VMAX].astype(float).copy()
 
 
 def _vector(value: np.ndarray | None, n: int, name: str, default: np.ndarray) -> np.ndarray:

@@ -41,9 +41,27 @@ class ACCheck:
     slack_bus: int                 # MATPOWER number
     slack_pg_mw: float             # what the slack generator ends up producing
     slack_shift_mw: float          # ... minus what the OPF asked of it
-    v_band: tuple[float, float]
+    v_band: tuple[float, float] | None      # the band applied to every bus, None: the case's
+    vmin_limit: np.ndarray | None = None    # the limits applied, p.u. per bus (Inf: no limit)
+    vmax_limit: np.ndarray | None = None
     violations: list[Violation] = field(default_factory=list)
     v: np.ndarray | None = field(default=None, repr=False)     # complex solution, p.u.
+
+    def describe_voltage_limits(self) -> str:
+        """The voltage limits checked, in words: ``V in [0.94, 1.06] p.u.`` for a band, else
+        the case's per-bus ``VMIN``/``VMAX`` and their range."""
+        if self.v_band is not None:
+            return f"V in [{self.v_band[0]:g}, {self.v_band[1]:g}] p.u."
+        if self.vmin_limit is None or self.vmin_limit.size == 0:
+            return "the case's VMIN/VMAX"
+        lo = np.unique(self.vmin_limit)
+        hi = np.unique(self.vmax_limit)
+
+        def span(v: np.ndarray) -> str:
+            return f"{v[0]:g}" if v.size == 1 else f"{v[0]:g}-{v[-1]:g}"
+        if lo.size == 1 and hi.size == 1:
+            return f"V in [{span(lo)}, {span(hi)}] p.u. (the case's VMIN/VMAX)"
+        return f"the case's per-bus VMIN/VMAX (VMIN {span(lo)}, VMAX {span(hi)} p.u.)"
 
     def to_dict(self, *, arrays: bool = True) -> dict:
         out = {
@@ -52,13 +70,17 @@ class ACCheck:
             "vm_max": float(self.vm_max), "max_loading_pct": _num(self.max_loading_pct),
             "losses_mw": float(self.losses_mw), "slack_bus": int(self.slack_bus),
             "slack_pg_mw": float(self.slack_pg_mw), "slack_shift_mw": float(self.slack_shift_mw),
-            "v_band": list(self.v_band),
+            "v_band": list(self.v_band) if self.v_band is not None else None,
+            "v_limits": "band" if self.v_band is not None else "case",
             "violations": [v.to_dict() for v in self.violations],
         }
         if arrays:
             out["vm"] = [float(v) for v in self.vm]
             out["va_deg"] = [float(v) for v in self.va_deg]
             out["loading_pct"] = [_num(v) for v in self.loading_pct]
+            if self.vmin_limit is not None:
+                out["vmin_limit"] = [_num(v) for v in self.vmin_limit]
+                out["vmax_limit"] = [_num(v) for v in self.vmax_limit]
         return out
 
 

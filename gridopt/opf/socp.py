@@ -54,7 +54,7 @@ class SOCPOPF(OPFModel):
         wr = cp.Variable(npair, name="wr")
         wi = cp.Variable(npair, name="wi")
         self.w, self.wr, self.wi = w, wr, wi
-        vmax, vmin = bus[:, idx.VMAX], bus[:, idx.VMIN]
+        vmax, vmin = self.vmax, self.vmin         # the case's VMIN/VMAX, or the v_band
         # VMAX = Inf is no upper limit (bound() leaves it out)
         cons = bound(w, vmin ** 2, vmax ** 2) + [
                 cp.SOC(w[pf_bus] + w[pt_bus],
