@@ -65,6 +65,40 @@ def test_opf_json_contract_with_every_mtd_option(capsys):
     assert data["export_mw"] == 5.0 and data["boundary_bus"] == 22
 
 
+def test_opf_echoes_the_set_points_and_the_no_mtd_reference(capsys):
+    argv = ["opf", "case30", "--dfacts", "10=0.1,15=-0.2", "--bes", "10=1.5", "--export", "22=5"]
+    code, out, _ = run(capsys, *argv, "--json")
+    data = json.loads(out)
+    sp = data["setpoints"]
+    assert code == 0 and [(d["branch"], d["from_bus"], d["to_bus"]) for d in sp["dfacts"]] \
+        == [(10, 6, 8), (15, 4, 12)]
+    assert sp["dfacts"][0]["x"] == pytest.approx(0.04 * 1.1)
+    assert sp["bes"] == [{"bus": 10, "setpoint_mw": 1.5, "soc_mwh": 5.0, "e_mwh": 10.0,
+                          "p_max_mw": 3.0}]
+    assert sp["export"] == {"bus": 22, "mw": 5.0} and sp["islanded"] is False
+    # the reference is the same OPF without D-FACTS changes and with the BES idle
+    _, ref_out, _ = run(capsys, "opf", "case30", "--dfacts", "10=0,15=0", "--bes", "10=0",
+                        "--export", "22=5", "--json")
+    plain = json.loads(ref_out)
+    ref = data["reference"]
+    assert ref["solved"] and ref["objective"] == pytest.approx(plain["objective"], rel=1e-6)
+    assert ref["mtd_cost"] == pytest.approx(data["objective"] - ref["objective"])
+    assert ref["mtd_total_cost"] == pytest.approx(data["total_cost"] - ref["total_cost"])
+    code, out, _ = run(capsys, *argv)
+    assert code == 0
+    for text in ("10     6     8    0.04000   +0.100    0.04400", "BES at bus 10: set-point "
+                 "+1.500 MW", "export: +5.000 MW at bus 22; grid-connected",
+                 f"no-MTD reference (D-FACTS at x0, BES idle; same loads, export, SOC) "
+                 f"{ref['objective']:.6f} $/h: MTD costs {ref['mtd_cost']:+.6f} $/h"):
+        assert text in out, text
+    # without MTD set-points no second solve: the dispatch is its own reference
+    code, out, _ = run(capsys, "opf", "case30", "--json")
+    ref = json.loads(out)["reference"]
+    assert not ref["solved"] and ref["mtd_cost"] == 0.0
+    code, out, _ = run(capsys, "opf", "case30", "--islanded")
+    assert "D-FACTS: none" in out and "export: none; islanded" in out and "MTD cost 0" in out
+
+
 def test_opf_islanded_socp(capsys):
     code, out, _ = run(capsys, "opf", "case30", "--formulation", "socp", "--islanded", "--json")
     data = json.loads(out)
@@ -94,6 +128,28 @@ def test_opf_human_report(capsys):
 def test_bad_input_exits_2_with_a_message(capsys, argv, words):
     code, _, err = run(capsys, *argv)
     assert code == 2 and words in err
+
+
+def test_opf_checks_the_case_bus_limits_unless_a_band_is_given(capsys):
+    """case30's VMAX is 1.1 at some buses and 1.05 at others: the AC check uses each bus's own
+    limits by default, and --v-band one band for every bus."""
+    case = load_case("case30")
+    code, out, _ = run(capsys, "opf", "case30", "--json")
+    ac = json.loads(out)["ac_check"]
+    assert code == 0 and ac["v_band"] is None and ac["v_limits"] == "case"
+    assert ac["vmin_limit"] == pytest.approx(case.bus[:, 12].tolist())
+    assert ac["vmax_limit"] == pytest.approx(case.bus[:, 11].tolist())
+    code, out, _ = run(capsys, "opf", "case30", "--v-band", "0.99,1.01", "--json")
+    ac = json.loads(out)["ac_check"]
+    assert code == 0 and ac["v_band"] == [0.99, 1.01] and ac["v_limits"] == "band"
+    low = {v["element"] for v in ac["violations"] if v["kind"] == "voltage_low"}
+    vm = np.array(ac["vm"])
+    assert low == {f"bus {b}" for b in case.bus_numbers[vm < 0.99]} and low
+    assert all(v["limit"] == 0.99 for v in ac["violations"] if v["kind"] == "voltage_low")
+    code, out, _ = run(capsys, "opf", "case30", "--v-band", "0.99,1.01")
+    assert code == 0 and "violation(s) of V in [0.99, 1.01] p.u." in out
+    code, out, _ = run(capsys, "opf", "case30")
+    assert "the case's per-bus VMIN/VMAX (VMIN 0.95, VMAX 1.05-1.1 p.u.)" in out
 
 
 def test_failed_opf_exits_3_with_json(capsys, tmp_path):
@@ -232,6 +288,12 @@ def test_simulate_refuses_an_unwritable_plot_before_calibrating(capsys, tmp_path
     (["opf", "case30", "--dfacts", "10=nan"], "--dfacts: '10=nan'"),
     (["opf", "case30", "--formulation", "socp", "--solver", "OSQP"],
      "'OSQP' cannot solve this problem; installed solvers that can: CLARABEL"),
+    (["opf", "case30", "--v-band", "1.06,0.94"], "argument --v-band: '1.06,0.94': need 0 < LO"),
+    (["opf", "case30", "--v-band", "0,1.05"], "argument --v-band: '0,1.05': need 0 < LO"),
+    (["opf", "case30", "--v-band", "0.9,inf"], "argument --v-band: must be a finite number"),
+    (["opf", "case30", "--v-band", "0.95"], "argument --v-band: '0.95' is not of the form LO,HI"),
+    (["opf", "case30", "--v-band", "0.9,1.1,1.2"], "argument --v-band"),
+    (["opf", "case30", "--v-band", "low,high"], "argument --v-band: 'low' is not a number"),
     (["simulate", "--warmup", "0"], "--warmup must be >= 20"),
     (["simulate", "--warmup", "-3"], "--warmup must be >= 20"),
     (["simulate", "--warmup", "5"], "--warmup must be >= 20"),

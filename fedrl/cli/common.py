@@ -39,6 +39,18 @@ def finite_float(text: str) -> float:
     return value
 
 
+def voltage_band(text: str) -> tuple[float, float]:
+    """``LO,HI`` in p.u. with ``0 < LO < HI``, both finite (argparse names the option)."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 2 or not all(parts):
+        raise argparse.ArgumentTypeError(f"'{text}' is not of the form LO,HI (p.u.), e.g. "
+                                         "0.95,1.05")
+    lo, hi = (finite_float(p) for p in parts)
+    if not 0.0 < lo < hi:
+        raise argparse.ArgumentTypeError(f"'{text}': need 0 < LO < HI (p.u.)")
+    return lo, hi
+
+
 def seed(text: str) -> int:
     """A random seed: an integer >= 0 (what numpy's generators take)."""
     try:

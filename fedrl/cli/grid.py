@@ -18,6 +18,7 @@ from fedrl.cli.common import (
     require_at_least,
     require_positive,
     solver_output_to_stderr,
+    voltage_band,
 )
 
 # Newton converges in a handful of iterations or not at all; a larger bound only overflows
@@ -91,12 +92,12 @@ def cmd_opf(args: argparse.Namespace) -> int:
     soc = [args.soc * u.e_mwh for u in units]
     with solver_output_to_stderr():             # a solver's banner never reaches stdout
         opf = cls(case, dfacts=devices, bes=units, boundary_bus=boundary, solver=args.solver,
-                  dt_h=args.dt)
+                  dt_h=args.dt, v_band=args.v_band)
+    common = {"soc_mwh": soc or None, "export_mw": export_mw, "islanded": args.islanded}
     try:
         with solver_output_to_stderr():
             res = opf.solve(dx=list(dfacts.values()) or None,
-                            bes_mw=list(bes_set.values()) or None, soc_mwh=soc or None,
-                            export_mw=export_mw, islanded=args.islanded)
+                            bes_mw=list(bes_set.values()) or None, **common)
     except OPFError as exc:
         if args.json:
             emit({"case": case.name, "status": getattr(exc, "status", "error"),
@@ -104,9 +105,12 @@ def cmd_opf(args: argparse.Namespace) -> int:
         else:
             print(f"brfed opf: {exc}", file=sys.stderr)
         return EXIT_FAILED
+    setpoints = _setpoints(case, opf, dfacts, bes_set, soc, boundary, export_mw, args.islanded)
+    reference = _reference(opf, res, bool(dfacts) or any(bes_set.values()), common)
     out = res.to_dict(arrays=True)
     out = {"case": case.name, "formulation": args.formulation, **out,
            "dfacts": {str(k): v for k, v in dfacts.items()}, "boundary_bus": boundary,
+           "setpoints": setpoints, "reference": reference,
            "compile_time_s": opf.compiled.compile_time}
     if args.plot:
         from fedrl.plots import plot_opf
@@ -116,16 +120,76 @@ def cmd_opf(args: argparse.Namespace) -> int:
     if args.json:
         emit(out)
         return EXIT_OK
-    _print_opf(case, res, args)
+    _print_opf(case, res, args, setpoints, reference)
     return EXIT_OK
 
 
-def _print_opf(case, res, args) -> None:
+def _setpoints(case, opf, dfacts: dict, bes_set: dict, soc: list, boundary: int | None,
+               export_mw: float, islanded: bool) -> dict:
+    """The MTD and operating set-points the solve applied, with each D-FACTS branch's ends and
+    reactances (p.u.): what the text output echoes and ``--json`` carries as ``setpoints``."""
+    from gridopt import idx
+
+    lines = []
+    for row, dx in dfacts.items():
+        br = case.branch[row - 1]
+        x0 = float(br[idx.BR_X])
+        lines.append({"branch": int(row), "from_bus": int(br[idx.F_BUS]),
+                      "to_bus": int(br[idx.T_BUS]), "x0": x0, "dx": float(dx),
+                      "x": x0 * (1.0 + dx)})
+    units = [{"bus": int(u.bus), "setpoint_mw": float(mw), "soc_mwh": float(e),
+              "e_mwh": float(u.e_mwh), "p_max_mw": float(u.p_mw)}
+             for u, mw, e in zip(opf.bes, bes_set.values(), soc)]
+    export = {"bus": int(boundary), "mw": float(export_mw)} if boundary is not None else None
+    return {"dfacts": lines, "bes": units, "export": export, "islanded": bool(islanded)}
+
+
+def _reference(opf, res, has_mtd: bool, common: dict) -> dict:
+    """The no-MTD reference: the same OPF solved once with every D-FACTS device at its base
+    reactance and every BES idle (same loads, SOC, export and islanding), and the MTD's cost
+    against it. Without MTD set-points the reference is the dispatch itself (no second solve).
+    A reference that fails is reported (``status``, ``error``), not raised."""
+    from gridopt.errors import OPFError
+
+    if has_mtd:
+        try:
+            with solver_output_to_stderr():
+                ref = opf.solve(dx=None if not opf.dfacts else [0.0] * len(opf.dfacts),
+                                bes_mw=[0.0] * len(opf.bes) or None, ac_check=False, **common)
+        except OPFError as exc:
+            return {"status": getattr(exc, "status", "error"), "error": str(exc),
+                    "objective": None, "total_cost": None, "pg": None, "mtd_cost": None,
+                    "mtd_cost_pct": None, "mtd_total_cost": None, "solved": True}
+    else:
+        ref = res
+    delta = res.objective - ref.objective
+    pct = 100.0 * delta / abs(ref.objective) if ref.objective else float("nan")
+    return {"status": ref.status, "error": None, "objective": float(ref.objective),
+            "total_cost": float(ref.total_cost), "pg": [float(x) for x in ref.pg],
+            "mtd_cost": float(delta), "mtd_cost_pct": pct,
+            "mtd_total_cost": float(res.total_cost - ref.total_cost), "solved": has_mtd}
+
+
+def _print_opf(case, res, args, setpoints: dict, reference: dict) -> None:
     ac = res.ac_check
     print(f"{case.name}: {args.formulation.upper()} OPF {res.status} with {res.solver} in "
           f"{res.solve_time_s * 1e3:.1f} ms ({res.iterations} iterations)")
+    _print_setpoints(setpoints)
     print(f"  operating cost {res.objective:.6f} $/h   penalties {res.penalty:.4f} $/h   "
           f"load shed {res.shed_total_mw:.3f} MW   line slack {res.line_slack_mw.sum():.3f} MW")
+    if not reference["solved"]:
+        print("  no MTD set-points: this dispatch is the no-MTD reference (MTD cost 0)")
+    elif reference["objective"] is None:
+        print(f"  no-MTD reference (D-FACTS at x0, BES idle) failed: {reference['error']}")
+    else:
+        pct = reference["mtd_cost_pct"]
+        share = f" ({pct:+.3f} %)" if math.isfinite(pct) else ""
+        print(f"  no-MTD reference (D-FACTS at x0, BES idle; same loads, export, SOC) "
+              f"{reference['objective']:.6f} $/h: MTD costs {reference['mtd_cost']:+.6f} $/h"
+              f"{share}; with penalties {reference['mtd_total_cost']:+.4f} $/h")
+        if any(p != 0 for p in res.bes.p_mw):
+            print("  (a BES discharge displaces generation: its energy is priced at its wear "
+                  "only)")
     print(f"  {'gen row':>7} {'bus':>5} {'Pg (MW)':>10}")
     for k, pg in enumerate(res.pg):
         print(f"  {k + 1:>7d} {int(case.gen[k, 0]):>5d} {pg:>10.3f}")
@@ -142,16 +206,37 @@ def _print_opf(case, res, args) -> None:
         print(f"  AC check: {state}; V in [{ac.vm_min:.4f}, {ac.vm_max:.4f}] p.u., {loading}, "
               f"losses {ac.losses_mw:.3f} MW, slack bus {ac.slack_bus} moved "
               f"{ac.slack_shift_mw:+.3f} MW")
-        lo, hi = ac.v_band
-        limits = f"V in [{lo}, {hi}] p.u." + (" or 100% loading" if rated else "")
+        limits = ac.describe_voltage_limits() + (" or 100% loading" if rated else "")
         if ac.violations:
             print(f"  {len(ac.violations)} violation(s) of {limits}:")
             for v in ac.violations[:20]:
-                print(f"    {v.kind:<13} {v.element:<11} {v.value:.4f} (limit {v.limit})")
+                print(f"    {v.kind:<13} {v.element:<11} {v.value:.4f} (limit {v.limit:g})")
             if len(ac.violations) > 20:
                 print(f"    ... and {len(ac.violations) - 20} more (see --json)")
         else:
             print(f"  no violations of {limits}")
+
+
+def _print_setpoints(sp: dict) -> None:
+    """The applied set-points: D-FACTS lines with their ends, BES units, the export."""
+    if sp["dfacts"]:
+        print(f"  {'D-FACTS':>7} {'from':>5} {'to':>5} {'x0 (p.u.)':>10} {'dx':>8} "
+              f"{'x (p.u.)':>10}")
+        for d in sp["dfacts"]:
+            print(f"  {d['branch']:>7d} {d['from_bus']:>5d} {d['to_bus']:>5d} {d['x0']:>10.5f} "
+                  f"{d['dx']:>+8.3f} {d['x']:>10.5f}")
+    else:
+        print("  D-FACTS: none")
+    if sp["bes"]:
+        for u in sp["bes"]:
+            print(f"  BES at bus {u['bus']}: set-point {u['setpoint_mw']:+.3f} MW (+ discharge), "
+                  f"SOC {u['soc_mwh']:.3f} of {u['e_mwh']:g} MWh, limit {u['p_max_mw']:g} MW")
+    else:
+        print("  BES: none")
+    e = sp["export"]
+    mode = "islanded (no upstream import)" if sp["islanded"] else "grid-connected"
+    print(f"  export: {e['mw']:+.3f} MW at bus {e['bus']}; {mode}" if e else
+          f"  export: none; {mode}")
 
 
 def add_parsers(sub) -> None:
@@ -194,6 +279,9 @@ def add_parsers(sub) -> None:
                     help="net export at the boundary bus, MW (a load there; negative imports)")
     op.add_argument("--islanded", action="store_true",
                     help="upstream grid unavailable: no import at the slack bus")
+    op.add_argument("--v-band", metavar="LO,HI", type=voltage_band, default=None,
+                    help="one voltage band (p.u.) for every bus in the AC check and the SOCP, "
+                         "e.g. 0.94,1.06 (default: each bus's VMIN/VMAX from the case)")
     op.add_argument("--plot", metavar="PNG",
                     help="draw the AC check's voltage profile and branch loadings to this file")
     op.add_argument("--json", action="store_true", help="print one JSON object")
