@@ -43,6 +43,48 @@ def test_pf_json_contract(capsys):
     assert np.allclose(data["va_deg"], ref["bus"][:, 8], atol=1e-6)
 
 
+def test_pf_generator_and_branch_tables_agree_with_pypower(capsys):
+    """The gen table (Q limits, the generators outside them flagged) and the branch table
+    (from-to, both ends' P/Q) against pypower's runpf on case118 without Q-limit enforcement."""
+    from conftest import to_ppc
+    from pypower.api import ppoption, runpf
+    case = load_case("case118")
+    code, out, _ = run(capsys, "pf", "case118", "--json")
+    data = json.loads(out)
+    ref, ok = runpf(to_ppc(case), ppoption(VERBOSE=0, OUT_ALL=0))
+    g, b = data["gen"], data["branch"]
+    assert code == 0 and ok
+    assert g["bus"] == ref["gen"][:, 0].astype(int).tolist()
+    assert np.allclose(g["qg_mvar"], ref["gen"][:, 2], atol=1e-5)
+    assert g["qmax_mvar"] == ref["gen"][:, 3].tolist()
+    assert g["qmin_mvar"] == ref["gen"][:, 4].tolist()
+    outside = np.flatnonzero((ref["gen"][:, 2] > ref["gen"][:, 3] + 1e-4)
+                             | (ref["gen"][:, 2] < ref["gen"][:, 4] - 1e-4)) + 1
+    assert g["q_flagged_rows"] == outside.tolist() and outside.size == 6
+    assert {g["flag"][r - 1] for r in outside} <= {"above_qmax", "below_qmin"}
+    assert b["from_bus"] == ref["branch"][:, 0].astype(int).tolist()
+    assert b["to_bus"] == ref["branch"][:, 1].astype(int).tolist()
+    for key, col in (("pf_mw", 13), ("qf_mvar", 14), ("pt_mw", 15), ("qt_mvar", 16)):
+        assert np.allclose(b[key], ref["branch"][:, col], atol=1e-5), key
+    assert all(x is None for x in b["loading_pct"])          # case118: rateA = 0
+    # enforced: the same rows held at their limit, said so in the table
+    code, out, _ = run(capsys, "pf", "case118", "--enforce-q-limits")
+    assert code == 0 and "6 generator(s) held at a Q limit: rows 9, 15, 16, 43, 46, 48" in out
+    assert out.count("Q-limited at Q") == 6
+    code, out, _ = run(capsys, "pf", "case118")
+    assert "6 generator(s) outside their Q limits" in out and out.count("BELOW QMIN") \
+        + out.count("ABOVE QMAX") == 6 and "no thermal ratings" in out
+    # case30 is rated: loading per branch, both in text and JSON
+    code, out, _ = run(capsys, "pf", "case30", "--json")
+    b = json.loads(out)["branch"]
+    c30 = load_case("case30")
+    sf = np.hypot(b["pf_mw"], b["qf_mvar"])
+    st = np.hypot(b["pt_mw"], b["qt_mvar"])
+    assert np.allclose(b["loading_pct"], 100 * np.maximum(sf, st) / c30.branch[:, 5])
+    code, out, _ = run(capsys, "pf", "case30")
+    assert "   10     6     8 " in out and "108.8%" in out
+
+
 def test_pf_accepts_a_path_and_prints_a_table(capsys, tmp_path):
     from gridopt import write_matpower
     path = tmp_path / "mine.m"

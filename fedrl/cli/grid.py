@@ -27,15 +27,18 @@ MAX_NEWTON_ITERATIONS = 1_000_000
 
 # ---------------------------------------------------------------------------- pf
 def cmd_pf(args: argparse.Namespace) -> int:
-    from gridopt import run_ac_pf
+    from gridopt import Network, run_ac_pf
 
     require_positive(args.tol, "--tol", " (p.u.)")
     require_at_least(args.max_iter, "--max-iter", 1)
     if args.max_iter > MAX_NEWTON_ITERATIONS:       # the compiled loop counts in 64 bits
         raise InputError(f"--max-iter must be <= {MAX_NEWTON_ITERATIONS}, got {args.max_iter}")
     case = load(args.case)
-    res = run_ac_pf(case, enforce_q_limits=args.enforce_q_limits, tol=args.tol,
+    net = Network(case)
+    res = run_ac_pf(net, enforce_q_limits=args.enforce_q_limits, tol=args.tol,
                     max_iter=args.max_iter)
+    gens = _generator_table(case, net, res)
+    branches = _branch_table(case, net, res)
     if args.json:
         emit({
             "case": case.name, "converged": bool(res.converged), "iterations": res.iterations,
@@ -45,6 +48,7 @@ def cmd_pf(args: argparse.Namespace) -> int:
             "qt": res.qt.tolist(), "losses_mw": float(res.losses_mw),
             "slack_bus": res.slack_bus, "q_limited_gen_rows": (res.q_limited + 1).tolist(),
             "q_limit_infeasible": bool(res.q_limit_infeasible),
+            "gen": gens, "branch": branches,
         })
     else:
         state = "converged" if res.converged else "DID NOT CONVERGE"
@@ -53,7 +57,103 @@ def cmd_pf(args: argparse.Namespace) -> int:
         print(f"{'bus':>6} {'Vm (p.u.)':>10} {'Va (deg)':>10}")
         for b, vm, va in zip(res.bus, res.vm, res.va_deg):
             print(f"{b:>6d} {vm:>10.5f} {va:>10.4f}")
+        _print_generators(gens, args.enforce_q_limits)
+        _print_branches(branches)
     return EXIT_OK if res.converged else EXIT_FAILED
+
+
+# MVAr: a generator's Q beyond its limit by more than this is flagged (the solver's tolerance
+# on 1e-8 p.u. mismatches is far below it)
+Q_LIMIT_TOL_MVAR = 1e-4
+
+
+def _generator_table(case, net, res) -> dict:
+    """Per case generator row: bus, P, Q, the Q limits and a flag. ``flag`` is ``"off"`` (out
+    of service), ``"at_qmax"``/``"at_qmin"`` (held at a limit and made PQ by
+    ``--enforce-q-limits``), ``"above_qmax"``/``"below_qmin"`` (outside a limit, not enforced),
+    or null; ``q_flagged_rows`` lists the 1-based rows with a Q flag."""
+    from gridopt import idx
+
+    gen = case.gen
+    on = set(net.gen_rows.tolist())
+    held = set(res.q_limited.tolist())
+    flags: list[str | None] = []
+    for k in range(case.n_gen):
+        qg, qmax, qmin = res.qg[k], gen[k, idx.QMAX], gen[k, idx.QMIN]
+        if k not in on:
+            flags.append("off")
+        elif k in held:
+            flags.append("at_qmax" if abs(qg - qmax) <= abs(qg - qmin) else "at_qmin")
+        elif qg > qmax + Q_LIMIT_TOL_MVAR:
+            flags.append("above_qmax")
+        elif qg < qmin - Q_LIMIT_TOL_MVAR:
+            flags.append("below_qmin")
+        else:
+            flags.append(None)
+    return {"row": list(range(1, case.n_gen + 1)),
+            "bus": [int(b) for b in gen[:, idx.GEN_BUS]],
+            "in_service": [k in on for k in range(case.n_gen)],
+            "pg_mw": [float(x) for x in res.pg], "qg_mvar": [float(x) for x in res.qg],
+            "qmin_mvar": [float(x) for x in gen[:, idx.QMIN]],
+            "qmax_mvar": [float(x) for x in gen[:, idx.QMAX]],
+            "flag": flags,
+            "q_flagged_rows": [k + 1 for k, f in enumerate(flags) if f not in (None, "off")]}
+
+
+def _branch_table(case, net, res) -> dict:
+    """Per case branch row: from-to buses, P/Q at both ends, losses, loading (null unrated)."""
+    from gridopt import idx
+
+    br = case.branch
+    on = set(net.branch_rows.tolist())
+    loading = res.loading_pct(case)
+    return {"row": list(range(1, case.n_branch + 1)),
+            "from_bus": [int(b) for b in br[:, idx.F_BUS]],
+            "to_bus": [int(b) for b in br[:, idx.T_BUS]],
+            "in_service": [k in on for k in range(case.n_branch)],
+            "pf_mw": [float(x) for x in res.pf], "qf_mvar": [float(x) for x in res.qf],
+            "pt_mw": [float(x) for x in res.pt], "qt_mvar": [float(x) for x in res.qt],
+            "loss_mw": [float(a + b) for a, b in zip(res.pf, res.pt)],
+            "rate_a_mva": [float(x) for x in br[:, idx.RATE_A]],
+            "loading_pct": [float(x) if math.isfinite(x) and k in on else None
+                            for k, x in enumerate(loading)]}
+
+
+_FLAG_TEXT = {None: "", "off": "out of service", "at_qmax": "Q-limited at QMAX (PQ)",
+              "at_qmin": "Q-limited at QMIN (PQ)", "above_qmax": "ABOVE QMAX",
+              "below_qmin": "BELOW QMIN"}
+
+
+def _print_generators(g: dict, enforced: bool) -> None:
+    print()
+    print(f"{'gen':>5} {'bus':>6} {'Pg (MW)':>10} {'Qg (MVAr)':>10} {'Qmin':>9} {'Qmax':>9}  flag")
+    for i, row in enumerate(g["row"]):
+        print(f"{row:>5d} {g['bus'][i]:>6d} {g['pg_mw'][i]:>10.3f} {g['qg_mvar'][i]:>10.3f} "
+              f"{g['qmin_mvar'][i]:>9.2f} {g['qmax_mvar'][i]:>9.2f}  {_FLAG_TEXT[g['flag'][i]]}")
+    n = len(g["q_flagged_rows"])
+    if n:
+        what = "held at a Q limit" if enforced else \
+            "outside their Q limits (--enforce-q-limits holds them at the limit)"
+        print(f"{n} generator(s) {what}: rows {', '.join(map(str, g['q_flagged_rows']))}")
+    else:
+        print("every in-service generator within its Q limits")
+
+
+def _print_branches(b: dict) -> None:
+    print()
+    print(f"{'branch':>6} {'from':>5} {'to':>5} {'Pf (MW)':>10} {'Qf (MVAr)':>10} "
+          f"{'Pt (MW)':>10} {'Qt (MVAr)':>10} {'loss MW':>8} {'loading':>8}")
+    for i, row in enumerate(b["row"]):
+        if not b["in_service"][i]:
+            tail = f"{'':>54}out of service"
+        else:
+            load = b["loading_pct"][i]
+            tail = (f"{b['pf_mw'][i]:>10.3f} {b['qf_mvar'][i]:>10.3f} {b['pt_mw'][i]:>10.3f} "
+                    f"{b['qt_mvar'][i]:>10.3f} {b['loss_mw'][i]:>8.3f} "
+                    + (f"{load:>7.1f}%" if load is not None else f"{'-':>8}"))
+        print(f"{row:>6d} {b['from_bus'][i]:>5d} {b['to_bus'][i]:>5d} {tail}")
+    if all(x is None for x in b["loading_pct"]):
+        print("no thermal ratings in the case (rateA = 0): loadings undefined")
 
 
 # ---------------------------------------------------------------------------- opf
