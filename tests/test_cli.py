@@ -301,6 +301,21 @@ def test_simulate_json_contract(capsys):
     assert {"events", "open_events"} <= set(d["islanding"])
 
 
+def test_simulate_progress_bars_and_open_islanding_events(capsys):
+    """A bar with ETA on stderr during the warm-up and the run (off with --quiet); microgrids
+    still islanded when the run stops are events in the summary, not "no events"."""
+    argv = ("simulate", "--steps", "3", "--warmup", "20", "--policy", "island_always")
+    code, out, err = run(capsys, *argv)
+    assert code == 0
+    assert "calibrating the detectors" in err and "simulating" in err and "/3 [" in err
+    assert "<" in err.split("simulating")[-1]                  # tqdm's elapsed<remaining
+    rows = [line for line in out.splitlines() if line[:4].strip().isdigit()]
+    assert len(rows) == 3 and all(line.count(" I ") == 4 for line in rows)
+    assert "islanding: 4 events (4 still open), " in out and "no events" not in out
+    code, quiet_out, err = run(capsys, *argv, "--quiet")
+    assert code == 0 and err == "" and quiet_out == out
+
+
 def test_simulate_refuses_an_unwritable_plot_before_calibrating(capsys, tmp_path):
     code, _, err = run(capsys, "simulate", "--plot", str(tmp_path / "no" / "such" / "x.png"))
     assert code == 2 and "--plot" in err and "does not exist" in err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from fedrl.cli.common import (
     EXIT_OK,
@@ -34,38 +35,52 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         overrides["warmup_steps"] = args.warmup
     if args.plot:
         check_writable(args.plot, "--plot")
+    from tqdm import tqdm
+
     from fedrl.env import make_env
     from fedrl.env.policies import make_policy, summarize
 
+    quiet = args.json or args.quiet
     env = make_env(args.preset, seed=args.seed, **overrides)
-    calibrate_with_progress(env, quiet=args.json)
+    calibrate_with_progress(env, quiet=quiet)
     obs, _ = env.reset(seed=args.seed)
     policy = make_policy(args.policy, args.seed)
     agents = list(env.possible_agents)
     log: list[dict] = []
     infos: dict = {}
     episode = 0
+    # the run's bar on stderr; table rows go through it (tqdm.write) so neither garbles the other
+    bar = tqdm(total=args.steps, desc="simulating", unit="step", file=sys.stderr,
+               disable=quiet, leave=False)
+
+    def say(line: str) -> None:
+        if bar.disable:
+            print(line)
+        else:
+            bar.write(line, file=sys.stdout)
     if not args.json:
         head = " ".join(f"{a:>26}" for a in agents)
-        print(f"{'step':>4} {head}")
-        print(f"{'':>4} " + " ".join(f"{'atk flg iso  imb MW  reward':>26}" for _ in agents))
-    for t in range(args.steps):
-        if not env.agents:
-            obs, _ = env.reset()
-            infos = {}
-            episode += 1
-        acts = policy(env, obs, infos)
-        obs, rew, _, _, infos = env.step(acts)
-        log.append({"episode": episode, "step": t, "mg": infos, "reward": rew})
-        if not args.json:
-            cells = []
-            for a in agents:
-                i = infos[a]
-                atk = {"sparse": "SPR", "stealthy": "STL", None: " . "}[i["attack"]["kind"]]
-                flag = " F " if i["detector"]["flag"] else " . "
-                iso = " I " if i["islanded"] else " . "
-                cells.append(f"{atk:>4}{flag}{iso}{i['imbalance_mw']:>8.2f}{rew[a]:>9.3f}")
-            print(f"{t:>4} " + " ".join(f"{c:>26}" for c in cells))
+        say(f"{'step':>4} {head}")
+        say(f"{'':>4} " + " ".join(f"{'atk flg iso  imb MW  reward':>26}" for _ in agents))
+    with bar:
+        for t in range(args.steps):
+            if not env.agents:
+                obs, _ = env.reset()
+                infos = {}
+                episode += 1
+            acts = policy(env, obs, infos)
+            obs, rew, _, _, infos = env.step(acts)
+            log.append({"episode": episode, "step": t, "mg": infos, "reward": rew})
+            if not args.json:
+                cells = []
+                for a in agents:
+                    i = infos[a]
+                    atk = {"sparse": "SPR", "stealthy": "STL", None: " . "}[i["attack"]["kind"]]
+                    flag = " F " if i["detector"]["flag"] else " . "
+                    iso = " I " if i["islanded"] else " . "
+                    cells.append(f"{atk:>4}{flag}{iso}{i['imbalance_mw']:>8.2f}{rew[a]:>9.3f}")
+                say(f"{t:>4} " + " ".join(f"{c:>26}" for c in cells))
+            bar.update(1)
     summary = summarize(log, agents, env.cluster.dt_h)
     out = {"preset": args.preset, "policy": args.policy, "steps": args.steps, "seed": args.seed,
            "metrics": summary, "islanding": env.islanding_statistics(),
@@ -123,4 +138,6 @@ def add_parsers(sub) -> None:
     si.add_argument("--plot", metavar="PNG",
                     help="draw voltages, costs, attacks, flags and islanding to this file")
     si.add_argument("--json", action="store_true", help="print one JSON object (with the log)")
+    si.add_argument("--quiet", action="store_true",
+                    help="no progress bars on stderr (--json implies it)")
     si.set_defaults(func=cmd_simulate)
