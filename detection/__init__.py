@@ -32,6 +32,7 @@ from detection.estimation import (
                                chi2_test,
                                chi2_threshold,
                                largest_normalized_residual,
+                               lnr_threshold,
 )
 from detection.kalman import KalmanStep, KalmanTracker
 from detection.meter import Meter
@@ -43,5 +44,6 @@ __all__ = ["ACStateEstimator", "BurstProcess", "BurstState", "CalibrationError",
            "LoadLevelAttack", "MeasurementError", "Meter", "MultiStatDetector", "SparseAttack",
            "StealthyAttack",
            "UnobservableError", "chi2_test", "chi2_threshold", "detection_metrics",
-           "detection_probability", "largest_normalized_residual", "principal_angles_deg",
+           "detection_probability", "largest_normalized_residual", "lnr_threshold",
+           "principal_angles_deg",
            "run_audit"]

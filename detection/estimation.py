@@ -8,7 +8,10 @@
   not change it) and factorised by :class:`gridopt.fastlu.FixedPatternLU` (SuperLU fallback).
 * :func:`chi2_test` — ``J = r'Wr`` against ``chi2.ppf(1 - alpha, m - n)``;
   :meth:`~DCStateEstimator.normalized_residuals` and :func:`largest_normalized_residual` —
-  ``|r_i| / sqrt(Omega_ii)`` with ``Omega = R - H G^-1 H'``, naming the suspect channel.
+  ``|r_i| / sqrt(Omega_ii)`` with ``Omega = R - H G^-1 H'``, naming the suspect channel; the
+  test of their maximum over the ``m`` tested channels at false-alarm rate ``alpha`` uses the
+  Bonferroni threshold :func:`lnr_threshold` (``3.0`` per channel would flag 82 % of clean
+  AC case118 scans, ``m = 726``).
 
 A singular gain matrix raises :class:`UnobservableError` naming the buses whose state the
 measurements do not determine.
@@ -22,7 +25,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.stats import chi2
+from scipy.stats import chi2, norm
 
 from detection.errors import UnobservableError
 from detection.meter import Meter
@@ -221,18 +224,40 @@ def _normalized(r: np.ndarray, omega: np.ndarray, var: np.ndarray) -> np.ndarray
     return out
 
 
+def lnr_threshold(m: int, alpha: float = 0.01) -> float:
+    """The largest-normalised-residual test's threshold for ``m`` tested channels at false-alarm
+    rate ``alpha``: ``norm.isf(alpha / (2 m))`` (two-sided Bonferroni).
+
+    Each normalised residual of clean Gaussian data is N(0, 1), so one channel exceeds ``t``
+    in magnitude with probability ``2 Q(t)``, and the maximum over ``m`` exceeds it with
+    probability at most ``2 m Q(t)`` (the union bound; equality as the residuals' correlations
+    vanish, below it otherwise). A fixed ``3.0`` is a per-channel test: over ``m = 726``
+    channels its false-alarm rate is ``1 - (1 - 0.0027)^726 ~ 0.86``."""
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+    if m < 1:
+        raise ValueError(f"the test needs at least one non-critical channel, got m = {m}")
+    return float(norm.isf(alpha / (2.0 * m)))
+
+
 def largest_normalized_residual(estimator: DCStateEstimator | ACStateEstimator,
-                                estimate: Estimate, threshold: float = 3.0) -> dict:
-    """The largest-normalised-residual test: the suspect channel and whether it exceeds
-    ``threshold`` (3.0 is the usual choice; Gaussian noise exceeds it with p ~ 0.003)."""
+                                estimate: Estimate, threshold: float | None = None,
+                                alpha: float = 0.01) -> dict:
+    """The largest-normalised-residual test: the suspect channel and whether its normalised
+    residual exceeds ``threshold``; by default :func:`lnr_threshold` of the non-critical
+    channels at false-alarm rate ``alpha`` (a given ``threshold`` is used as it is, e.g. the
+    classical per-channel ``3.0``). Critical channels (``Omega_ii ~ 0``) are not tested."""
     rn = estimator.normalized_residuals(estimate)
     if np.all(np.isnan(rn)):
         raise UnobservableError("every measurement is critical: no redundancy to test",
                                 buses=[])
+    tested = int(np.sum(~np.isnan(rn)))
+    thr = lnr_threshold(tested, alpha) if threshold is None else float(threshold)
     k = int(np.nanargmax(rn))
-    return {"flag": bool(rn[k] > threshold), "index": k,
+    return {"flag": bool(rn[k] > thr), "index": k,
             "channel": estimator.meter.labels[k], "value": float(rn[k]),
-            "threshold": threshold, "critical_channels": int(np.sum(np.isnan(rn)))}
+            "threshold": thr, "alpha": alpha if threshold is None else None,
+            "tested_channels": tested, "critical_channels": int(np.sum(np.isnan(rn)))}
 
 
 class _GainPattern:

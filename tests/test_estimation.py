@@ -17,6 +17,7 @@ from detection import (
     UnobservableError,
     chi2_test,
     largest_normalized_residual,
+    lnr_threshold,
 )
 from gridopt import MeasurementSet, Network, load_case, run_ac_pf, run_dc_pf
 
@@ -92,6 +93,48 @@ def test_largest_normalized_residual_names_the_bad_channel(rng):
     z[250] += 0.2
     res = largest_normalized_residual(ac, ac.estimate(z))
     assert res["index"] == 250 and res["flag"]
+
+
+def test_lnr_false_alarm_rate_on_clean_data_is_at_most_alpha(rng):
+    """The maximum of m normalised residuals against the per-channel 3.0 flags most clean
+    scans; against the Bonferroni threshold at most alpha of them (binomial tolerance)."""
+    from scipy.stats import binom, norm
+    net, meter, theta = _dc_setup("case118")
+    est = DCStateEstimator(meter)
+    n, alpha = 4000, 0.05
+    flags, classic = 0, 0
+    for _ in range(n):
+        e = est.estimate(meter.measure(theta, rng))
+        res = largest_normalized_residual(est, e, alpha=alpha)
+        flags += res["flag"]
+        classic += res["value"] > 3.0
+    m = res["tested_channels"]
+    assert res["threshold"] == pytest.approx(norm.isf(alpha / (2 * m))) and res["alpha"] == alpha
+    assert lnr_threshold(m, alpha) == res["threshold"]
+    # the union bound holds with equality only for uncorrelated residuals: at most alpha,
+    # and not far below it (these residuals are weakly correlated)
+    assert flags <= binom.ppf(0.999, n, alpha)
+    assert flags >= binom.ppf(0.001, n, alpha / 2)
+    assert classic / n > 0.5
+    # an explicit threshold is used as given
+    fixed = largest_normalized_residual(est, e, threshold=3.0)
+    assert fixed["threshold"] == 3.0 and fixed["alpha"] is None
+    with pytest.raises(ValueError, match="alpha"):
+        lnr_threshold(m, 0.0)
+
+
+def test_the_readme_detection_example_does_not_flag_its_clean_data():
+    """README's AC case118 example: LNR 4.10 on q_from[branch 57] is below the Bonferroni
+    threshold for 726 channels (4.35 at alpha = 0.01); the per-channel 3.0 flagged it."""
+    net = Network(load_case("case118"))
+    meter = Meter(net, model="ac")
+    est = ACStateEstimator(meter)
+    z = meter.measure(run_ac_pf(net).v, np.random.default_rng(0))
+    e = est.estimate(z)
+    assert not chi2_test(e, alpha=0.01)[0]
+    res = largest_normalized_residual(est, e)
+    assert res["channel"] == "q_from[branch 57]" and res["value"] == pytest.approx(4.098, abs=1e-3)
+    assert not res["flag"] and res["threshold"] == pytest.approx(4.347, abs=1e-3)
 
 
 def test_kalman_innovation_follows_chi2_and_flags_an_attack(rng):
