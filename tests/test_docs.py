@@ -1,0 +1,30 @@
+"""The documentation points only at files the project has (its own architecture page, never a
+design document outside the repository)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PAGES = [ROOT / "README.md", ROOT / "RESULTS.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_pages_link_only_to_files_in_the_repository(page):
+    text = page.read_text()
+    assert "DESIGN.md" not in text and "../shared" not in text
+    for target in re.findall(r"\]\(([^)\s]+)\)", text):
+        if re.match(r"[a-z]+:|#", target):           # a web address or an anchor
+            continue
+        path = (page.parent / target.split("#")[0]).resolve()
+        assert path.is_relative_to(ROOT) and path.exists(), f"{page.name}: {target}"
+    for named in re.findall(r"`(docs/[\w./-]+\.md)`", text):
+        assert (ROOT / named).exists(), f"{page.name}: {named}"
+
+
+def test_the_architecture_page_is_linked_from_the_readme():
+    assert (ROOT / "docs" / "architecture.md").exists()
+    assert "docs/architecture.md" in (ROOT / "README.md").read_text()
