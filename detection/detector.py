@@ -7,8 +7,11 @@ buffer, default the 99th):
 ``mahalanobis``  ``mean(((z - mu) / s)^2)`` with the adaptive scale
                  ``s = max(sigma_hat, beta |mu|, sigma_min)`` (no channel can collapse to a
                  zero variance and blow the statistic up).
-``autoencoder``  ``||u - f(u)||^2`` of a small torch autoencoder trained on the calibration
-                 buffer, ``u = (z - mu) / s`` (inference runs in numpy on its weights).
+``autoencoder``  ``||u - f(u)||^2`` of a small torch autoencoder trained on every other
+                 step of the calibration buffer, ``u = (z - mu) / s`` with its own ``mu``
+                 and ``s``; its threshold is the split-conformal quantile of its errors on
+                 the steps it did not see (:func:`conformal_quantile`); inference runs in
+                 numpy on its weights.
 ``cusum``        ``S_t = max(0, S_{t-1} + g_t - k)`` of the standardised Mahalanobis
                  statistic ``g_t``: slow drifts accumulate. After an alarm the sum restarts
                  from 0 (Page's restart rule), so an attack that ends does not leave a memory
@@ -147,6 +150,19 @@ def train_autoencoder(U: np.ndarray, hidden: tuple[int, int], epochs: int, lr: f
                                mod.bias.detach().numpy().copy()) for mod in lin])
 
 
+def conformal_quantile(scores: np.ndarray, level: float) -> float:
+    """The split-conformal threshold of held-out ``scores`` at ``level`` (e.g. 0.99): the
+    ``ceil((n + 1) level)``-th smallest score. A fresh score exchangeable with them exceeds it
+    with probability at most ``1 - level`` and at least ``1 - level - 1 / (n + 1)``. With
+    ``n < level / (1 - level)`` scores that rank does not exist and the largest is returned
+    (the rate is then about ``1 / (n + 1)``, above ``1 - level``)."""
+    s = np.sort(np.asarray(scores, float).ravel())
+    if s.size == 0:
+        raise CalibrationError("no held-out scores to set a threshold on")
+    k = int(np.ceil((s.size + 1) * level))
+    return float(s[min(max(k, 1), s.size) - 1])
+
+
 class MultiStatDetector:
     """Calibrate on clean data, then :meth:`step` every measurement vector."""
 
@@ -174,19 +190,27 @@ class MultiStatDetector:
         for name, arr in (("chi2", J), ("kalman", nis)):
             if name in cfg.tests and arr is None:
                 raise CalibrationError(f"the '{name}' test is configured: pass its statistics")
-        # the fitted parts (mu, scale, autoencoder) come from the whole buffer; the statistics
-        # that set the thresholds are out of sample: two interleaved folds, each scored by
-        # the parts fitted on the other (an autoencoder's in-sample error is far too low:
-        # thresholding it in sample made it fire on ~1/4 of fresh clean steps)
-        self._fit(Z, seed=cfg.seed)
+        # mu and the scale come from the whole buffer; the statistics that set the thresholds
+        # are out of sample: two interleaved folds, each scored by the mu and scale fitted on
+        # the other. The autoencoder is split-conformal: the one deployed is trained on the even
+        # steps and its threshold is the conformal quantile of its errors on the odd ones, which
+        # it never saw, so a fresh clean step exceeds it with probability ~(1 - percentile)
+        # (thresholding an autoencoder on its training error made it fire on ~1/4 of fresh
+        # clean steps; on fold models trained on half the buffer while the deployed one saw all
+        # of it, on 0.14 % against a nominal 1 %: it generalised better than its calibration)
+        self._fit(Z, seed=cfg.seed, autoencoder=False)
         folds = [np.arange(0, Z.shape[0], 2), np.arange(1, Z.shape[0], 2)]
-        oof = {k: np.empty(Z.shape[0]) for k in ("magnitude", "mahalanobis", "autoencoder")}
+        oof = {k: np.empty(Z.shape[0]) for k in ("magnitude", "mahalanobis")}
         for f, other in ((folds[0], folds[1]), (folds[1], folds[0])):
             part = MultiStatDetector(self.m, cfg)
-            part._fit(Z[other], seed=cfg.seed + 1)
+            part._fit(Z[other], seed=cfg.seed + 1, autoencoder=False)
             for k, v in part._raw(Z[f]).items():
                 oof[k][f] = v
-        stats = {k: v for k, v in oof.items() if k != "autoencoder" or "autoencoder" in cfg.tests}
+        stats: dict[str, np.ndarray] = dict(oof)
+        held_out: np.ndarray | None = None
+        if "autoencoder" in cfg.tests:
+            self._fit_autoencoder(Z[folds[0]], seed=cfg.seed)
+            held_out = self._ae_error(Z[folds[1]])
         self.maha_mean = float(oof["mahalanobis"].mean())
         self.maha_std = float(max(oof["mahalanobis"].std(), 1e-12))
         g = (oof["mahalanobis"] - self.maha_mean) / self.maha_std
@@ -203,29 +227,47 @@ class MultiStatDetector:
         for name, vals in stats.items():
             self.thresholds[name] = float(np.percentile(vals, cfg.percentile))
             self.medians[name] = float(np.median(vals))
+        if held_out is not None:
+            self.thresholds["autoencoder"] = conformal_quantile(held_out, cfg.percentile / 100)
+            self.medians["autoencoder"] = float(np.median(held_out))
         self._cusum = 0.0
         self.calibrated = True
         return dict(self.thresholds)
 
-    def _fit(self, Z: np.ndarray, seed: int) -> None:
-        """mu, the adaptive scale and the autoencoder from the rows of ``Z``."""
+    def _fit(self, Z: np.ndarray, seed: int, autoencoder: bool = True) -> None:
+        """mu, the adaptive scale and (if configured and asked) the autoencoder from ``Z``."""
         cfg = self.config
         self.mu = Z.mean(axis=0)
         sigma_hat = Z.std(axis=0, ddof=1)
         self.scale = np.maximum.reduce([sigma_hat, cfg.beta * np.abs(self.mu),
                                         np.full(self.m, cfg.sigma_min)])
         self.mu_norm = max(float(np.linalg.norm(self.mu)), 1e-12)
-        if "autoencoder" in cfg.tests:
-            self.ae = train_autoencoder((Z - self.mu) / self.scale, cfg.ae_hidden,
-                                        cfg.ae_epochs, cfg.ae_lr, seed)
+        if autoencoder and "autoencoder" in cfg.tests:
+            self._fit_autoencoder(Z, seed)
+
+    def _fit_autoencoder(self, Z: np.ndarray, seed: int) -> None:
+        """The autoencoder and its own standardisation, both from the rows of ``Z`` only (its
+        held-out errors are then exchangeable with a fresh step's)."""
+        cfg = self.config
+        self.ae_mu = Z.mean(axis=0)
+        sigma_hat = Z.std(axis=0, ddof=1) if Z.shape[0] > 1 else np.zeros(self.m)
+        self.ae_scale = np.maximum.reduce([sigma_hat, cfg.beta * np.abs(self.ae_mu),
+                                           np.full(self.m, cfg.sigma_min)])
+        self.ae = train_autoencoder((Z - self.ae_mu) / self.ae_scale, cfg.ae_hidden,
+                                    cfg.ae_epochs, cfg.ae_lr, seed)
+
+    def _ae_error(self, Z: np.ndarray) -> np.ndarray:
+        """``||u - f(u)||^2`` per row of ``Z``, ``u`` standardised as the autoencoder was."""
+        U = (Z - self.ae_mu) / self.ae_scale
+        return np.sum((U - self.ae(U)) ** 2, axis=1)
 
     def _raw(self, Z: np.ndarray) -> dict[str, np.ndarray]:
         """Memoryless statistics of the rows of ``Z`` under the current fit."""
         U = (Z - self.mu) / self.scale
         out = {"magnitude": np.linalg.norm(Z - self.mu, axis=1) / self.mu_norm,
                "mahalanobis": np.mean(U ** 2, axis=1)}
-        if "autoencoder" in self.config.tests:
-            out["autoencoder"] = np.sum((U - self.ae(U)) ** 2, axis=1)
+        if getattr(self, "ae", None) is not None:
+            out["autoencoder"] = self._ae_error(Z)
         return out
 
     def _cusum_series(self, g: np.ndarray, threshold: float | None) -> np.ndarray:
@@ -263,7 +305,7 @@ class MultiStatDetector:
         out = {"magnitude": float(np.linalg.norm(z - self.mu)) / self.mu_norm,
                "mahalanobis": maha, "cusum": self._cusum}
         if "autoencoder" in cfg.tests:
-            out["autoencoder"] = float(np.sum((u - self.ae(u[None, :])[0]) ** 2))
+            out["autoencoder"] = float(self._ae_error(z[None, :])[0])
         for name, val in (("chi2", J), ("kalman", nis)):
             if name in cfg.tests:
                 if val is None:
@@ -315,8 +357,9 @@ class MultiStatDetector:
              "scale": self.scale.tolist(), "mu_norm": self.mu_norm,
              "maha_mean": self.maha_mean, "maha_std": self.maha_std,
              "thresholds": self.thresholds, "medians": self.medians, "cusum": self._cusum}
-        if hasattr(self, "ae"):
+        if getattr(self, "ae", None) is not None:
             d["ae"] = [[w.tolist(), b.tolist()] for w, b in self.ae.weights]
+            d["ae_mu"], d["ae_scale"] = self.ae_mu.tolist(), self.ae_scale.tolist()
         return d
 
     @classmethod
@@ -332,6 +375,10 @@ class MultiStatDetector:
         det._cusum = float(d["cusum"])
         if "ae" in d:
             det.ae = _NumpyAutoencoder([(np.array(w), np.array(b)) for w, b in d["ae"]])
+            # a state saved before the autoencoder had its own standardisation used the
+            # detector's
+            det.ae_mu = np.array(d.get("ae_mu", d["mu"]))
+            det.ae_scale = np.array(d.get("ae_scale", d["scale"]))
         det.calibrated = True
         return det
 

@@ -169,6 +169,40 @@ def test_every_test_fires_at_about_its_nominal_rate_on_fresh_clean_data():
     assert np.mean([o.flag for o in out]) < 0.03
 
 
+def test_autoencoder_fires_at_its_nominal_rate_on_fresh_clean_data():
+    """Split-conformal threshold: trained on half the buffer, thresholded on the held-out
+    half's errors. For exchangeable scores the fresh-step rate given the calibration is
+    Beta(n + 1 - k, k) (k the conformal rank of n held-out scores), so the fires among T fresh
+    steps are beta-binomial: the count must lie within its 0.1 % and 99.9 % quantiles (with
+    the deployed model trained on the whole buffer and the threshold from half-buffer fold
+    models, 0.20 % of fresh steps fired against the nominal 1 %)."""
+    from scipy.stats import betabinom
+
+    from detection.detector import conformal_quantile
+    rng = np.random.default_rng(11)
+    m, n_cal, n_fresh = 71, 2000, 5000
+    A = rng.normal(size=(m, 10))
+
+    def draw(n):
+        return 1 + (rng.normal(size=(n, 10)) @ A.T) * 0.01 + 0.005 * rng.normal(size=(n, m))
+    det = MultiStatDetector(m, DetectorConfig(ae_epochs=60))
+    det.calibrate(draw(n_cal))
+    fires = sum(det.step(z).votes["autoencoder"] for z in draw(n_fresh))
+    n_hold = n_cal // 2
+    k = int(np.ceil((n_hold + 1) * 0.99))
+    law = betabinom(n_fresh, n_hold + 1 - k, k)
+    assert law.ppf(0.001) <= fires <= law.ppf(0.999), fires / n_fresh
+    # the conformal rank: the ceil((n + 1) level)-th smallest; the largest when n is too small
+    scores = np.arange(1.0, 101.0)
+    assert conformal_quantile(scores, 0.99) == 100.0 and conformal_quantile(scores, 0.9) == 91.0
+    assert conformal_quantile(scores[:10], 0.99) == 10.0
+    # a saved detector scores as the original (its autoencoder standardisation included)
+    restored = MultiStatDetector.from_state_dict(det.state_dict())
+    z = draw(1)[0]
+    assert restored.step(z).stats["autoencoder"] == pytest.approx(
+        det.statistics(z)["autoencoder"])
+
+
 def test_a_solo_test_raises_the_flag_alone_and_the_score_counts_it():
     rng = np.random.default_rng(3)
     m = 40
