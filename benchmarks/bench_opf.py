@@ -1,94 +1,270 @@
-"""OPF speed: the compiled DC OPF re-solved with new D-FACTS set-points and loads, against
-building it anew, pandapower.rundcopp and pypower.rundcopf; SOCP build and re-solve times.
+"""DC OPF speed as the environment pays it: our compiled re-solve with new MTD (D-FACTS)
+set-points and loads every repetition, against a plain cvxpy DPP re-solve of the same problem
+(OSQP and Clarabel), pandapower ``rundcopp`` and pypower ``rundcopf``, interleaved in one
+process, answers checked; the SOCP build and re-solve beside.
 
-    python benchmarks/bench_opf.py --json bench_opf.json [--repeat 30]
+    python benchmarks/bench_opf.py --json benchmarks/results/bench_opf.json
 
-Per case: ``ours_ms`` (DC re-solve), ``rebuild_ms`` (build + solve from scratch),
-``pandapower_ms``, ``pypower_ms``, ``ratio_<peer>`` (peer / ours, ``ratio_rebuild`` too),
-``socp_ms`` (SOCP re-solve), ``socp_build_ms`` (build + first solve), iteration counts, and the
-objective of each so that the same problem is being timed.
+The problem of repetition ``r`` (seeded by ``r``): 12 D-FACTS devices on lines (branches with
+no transformer tap), evenly spread over the case, each at ``dx ~ U(-0.2, 0.2)`` (reactance
+``x0 (1 + dx)``), and every bus's load scaled by ``U(0.95, 1.05)``. A peer's answer is
+compared with ours in every repetition: ``max(|f - f_ours| / |f_ours|, max |pg - pg_ours| /
+sum(Pd))`` (objective = generation cost, dispatch in MW) must stay within ``--tol`` (1e-6),
+else ``"mismatch"`` and no ratio.
+
+Groups (each a separate interleaved run):
+
+* ``warm``: ours ``DCOPF.solve(dx=, pd_mw=, ac_check=False)`` (OSQP, the default for these
+  quadratic-cost cases) vs ``cvxpy_osqp`` / ``cvxpy_clarabel``: the same ``cp.Problem``
+  (built once, DPP) with its parameters set and ``Problem.solve(solver, warm_start=True)``
+  (cvxpy's default settings; our input handling is shared by both sides) and pandapower
+  ``rundcopp`` on one net whose loads and line reactances are rewritten (pandapower has no
+  re-solve: every call rebuilds its problem);
+* ``warm_ac_check``: the same with our AC check of the dispatch on both sides (ours and the
+  cvxpy peers, through ``DCOPF.solve(ac_check=True)``);
+* ``warm_clarabel``: ours compiled for Clarabel vs ``cvxpy_clarabel`` (solver against solver);
+* ``cold`` (a fresh object and its first solve, libraries imported): ours ``DCOPF(case, ...)``
+  build + solve vs pandapower ``rundcopp`` on a fresh copy of the net (copy untimed) and pypower
+  ``rundcopf(ppc)`` (always cold).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 
+import _pin  # noqa: F401  (thread variables before numpy)
 import numpy as np
-from _common import add_ratios, case_for, machine, median_ms, quiet, to_ppc, write
+from _common import case_for, machine, quiet, to_ppc, write
+from harness import Contender, clean, interleave, summary
 
 from gridopt import DCOPF, SOCPOPF, DFactsLine
 
 N_DFACTS = 12
 
 
-def bench_case(name: str, repeat: int, rng: np.random.Generator) -> dict:
-    case = case_for(name)
-    rows = np.linspace(1, case.n_branch, N_DFACTS, dtype=int)
-    devices = [DFactsLine(int(r), -0.2, 0.2) for r in rows]
-    pd0 = case.bus[:, 2].copy()
-    draws = {}
+class Problem:
+    def __init__(self, name: str, seed: int = 0) -> None:
+        self.name = name
+        self.case = case_for(name)
+        br = self.case.branch
+        lines = np.flatnonzero((br[:, 8] == 0) & (br[:, 10] > 0))
+        self.rows = lines[np.linspace(0, len(lines) - 1, N_DFACTS).astype(int)]   # 0-based
+        self.devices = [DFactsLine(int(r) + 1, -0.2, 0.2) for r in self.rows]
+        self.pd0 = self.case.bus[:, 2].copy()
+        self.qd0 = self.case.bus[:, 3].copy()
+        self.x0 = br[self.rows, 3].copy()
+        self.seed = seed
 
-    def new_setpoints():
-        draws["dx"] = rng.uniform(-0.2, 0.2, len(devices))
-        draws["pd"] = pd0 * rng.uniform(0.95, 1.05, case.n_bus)
+    def draw(self, rep: int) -> dict:
+        rng = np.random.default_rng([self.seed, rep + 1000])
+        s = rng.uniform(0.95, 1.05, self.case.n_bus)
+        return {"dx": rng.uniform(-0.2, 0.2, N_DFACTS), "pd": self.pd0 * s, "qd": self.qd0 * s}
 
-    out: dict = {"n_dfacts": len(devices)}
-    dc = DCOPF(case, dfacts=devices)
-    out["dc_solver"] = dc.solver
-    first = dc.solve(ac_check=False)
-    out["dc_objective"] = first.objective
-    out["ours_ms"] = median_ms(lambda: dc.solve(dx=draws["dx"], pd_mw=draws["pd"],
-                                                ac_check=False),
-                               setup=new_setpoints, repeat=repeat)
-    last = dc.solve(dx=draws["dx"], pd_mw=draws["pd"], ac_check=False)
-    out["ours_iterations"] = last.iterations
-    out["ours_with_ac_check_ms"] = median_ms(
-        lambda: dc.solve(dx=draws["dx"], pd_mw=draws["pd"]), setup=new_setpoints, repeat=repeat)
+    def ppc(self, x: dict) -> dict:
+        ppc = to_ppc(self.case)
+        ppc["bus"][:, 2], ppc["bus"][:, 3] = x["pd"], x["qd"]
+        ppc["branch"][self.rows, 3] = self.x0 * (1 + x["dx"])
+        return ppc
 
-    def rebuild():
-        DCOPF(case, dfacts=devices).solve(dx=draws["dx"], pd_mw=draws["pd"], ac_check=False)
-    out["rebuild_ms"] = median_ms(rebuild, setup=new_setpoints, repeat=max(5, repeat // 3))
+    def opf(self, solver: str | None = None, plain: bool = False) -> DCOPF:
+        opf = DCOPF(self.case, dfacts=self.devices, solver=solver)
+        if plain:          # cvxpy's own Problem.solve on the same DPP problem
+            opf.compiled.fallback_reason = "benchmark peer: plain cvxpy Problem.solve"
+        return opf
 
-    import pandapower as pp
+
+def answer_diff(p: Problem):
+    total = float(np.sum(np.abs(p.pd0)))
+
+    def diff(ours, theirs) -> float:
+        if theirs is None:
+            return np.inf
+        f0, pg0 = ours
+        f1, pg1 = theirs
+        return max(abs(f1 - f0) / max(abs(f0), 1.0), float(np.max(np.abs(pg1 - pg0))) / total)
+    return diff
+
+
+def our_opf(p: Problem, name: str, solver=None, plain=False, ac_check=False) -> Contender:
+    opf = p.opf(solver, plain)
+    opf.solve(ac_check=False)
+
+    def run(x):
+        r = opf.solve(dx=x["dx"], pd_mw=x["pd"], qd_mvar=x["qd"], ac_check=ac_check)
+        if ac_check and not r.ac_check.converged:
+            return None
+        return r.objective, r.pg
+    return Contender(name, run)
+
+
+def ours_cold(p: Problem) -> Contender:
+    def run(x):
+        r = p.opf().solve(dx=x["dx"], pd_mw=x["pd"], qd_mvar=x["qd"], ac_check=False)
+        return r.objective, r.pg
+    return Contender("ours", run)
+
+
+# ---------------------------------------------------------------------- pandapower
+def pandapower_net(p: Problem):
     from pandapower.converter.pypower import from_ppc
-    try:
-        net = from_ppc(to_ppc(case), f_hz=60, validate_conversion=False)
-        pp.rundcopp(net)
-        out["pandapower_objective"] = float(net.res_cost)
-        out["pandapower_ms"] = median_ms(lambda: pp.rundcopp(net), repeat=max(5, repeat // 3))
-    except Exception as exc:            # a peer failing on a case is a result, not a crash
-        out["pandapower_error"] = f"{type(exc).__name__}: {exc}"
+    ppc = to_ppc(p.case)
+    ppc["bus"][:, 9] = 100.0     # one base kV: lines stay lines (see bench_powerflow)
+    with np.errstate(all="ignore"):
+        net = from_ppc(ppc, f_hz=60, validate_conversion=False)
+    br = net._from_ppc_lookups["branch"]
+    kinds = br["element_type"].to_numpy()[p.rows]
+    if not np.all(kinds == "line"):
+        raise RuntimeError(f"D-FACTS rows not all pandapower lines: {set(kinds)}")
+    lines = br["element"].to_numpy()[p.rows].astype(int)
+    gl = net._from_ppc_lookups["gen"]
+    return net, lines, gl
 
+
+def _pp_apply(net, rows, lines, xline0, x) -> None:
+    load, sgen = rows
+    net.load["p_mw"] = x["pd"][load]
+    net.load["q_mvar"] = x["qd"][load]
+    if len(sgen):
+        net.sgen["p_mw"] = -x["pd"][sgen]
+        net.sgen["q_mvar"] = -x["qd"][sgen]
+    net.line.loc[lines, "x_ohm_per_km"] = xline0 * (1 + x["dx"])
+
+
+def _pp_answer(net, gl, n_gen):
+    if not net.OPF_converged:
+        return None
+    pg = np.zeros(n_gen)
+    for kind, table in (("gen", net.res_gen), ("ext_grid", net.res_ext_grid),
+                        ("sgen", net.res_sgen)):
+        sel = gl["element_type"].to_numpy() == kind
+        if sel.any():
+            pg[sel] = table.loc[gl["element"].to_numpy()[sel].astype(int), "p_mw"].to_numpy()
+    return float(net.res_cost), pg
+
+
+def _pp_setup(p: Problem):
+    import pandapower as pp
+    net, lines, gl = pandapower_net(p)
+    rows = (net.bus.index.get_indexer(net.load.bus), net.bus.index.get_indexer(net.sgen.bus))
+    xline0 = net.line.loc[lines, "x_ohm_per_km"].to_numpy().copy()
+    pp.rundcopp(net)
+    return pp, net, lines, gl, rows, xline0
+
+
+def pandapower_warm(p: Problem) -> Contender:
+    pp, net, lines, gl, rows, xline0 = _pp_setup(p)
+
+    def run(x):
+        _pp_apply(net, rows, lines, xline0, x)
+        pp.rundcopp(net)
+        return _pp_answer(net, gl, p.case.n_gen)
+    return Contender("pandapower", run)
+
+
+def pandapower_cold(p: Problem) -> Contender:
+    pp, net0, lines, gl, rows, xline0 = _pp_setup(p)
+
+    def prepare(x):
+        net = copy.deepcopy(net0)
+        net["_ppc"] = None
+        _pp_apply(net, rows, lines, xline0, x)
+        return net
+
+    def run(net):
+        pp.rundcopp(net)
+        return _pp_answer(net, gl, p.case.n_gen)
+    return Contender("pandapower", run, prepare)
+
+
+def pypower_cold(p: Problem) -> Contender:
     from pypower.api import ppoption, rundcopf
     opt = ppoption(VERBOSE=0, OUT_ALL=0)
-    out["pypower_objective"] = float(rundcopf(to_ppc(case), opt)["f"])
-    out["pypower_ms"] = median_ms(lambda: rundcopf(to_ppc(case), opt),
-                                  repeat=max(5, repeat // 3))
 
-    def socp_build():
-        SOCPOPF(case, dfacts=devices).solve(ac_check=False)
-    out["socp_build_ms"] = median_ms(socp_build, repeat=max(3, repeat // 6), warmup=1)
-    socp = SOCPOPF(case, dfacts=devices)
-    out["socp_objective"] = socp.solve(ac_check=False).objective
-    out["socp_ms"] = median_ms(lambda: socp.solve(dx=draws["dx"], pd_mw=draws["pd"],
-                                                  ac_check=False),
-                               setup=new_setpoints, repeat=max(5, repeat // 3))
-    add_ratios(out, ("pandapower", "pypower", "rebuild"))
+    def run(ppc):
+        r = rundcopf(ppc, opt)
+        return (float(r["f"]), r["gen"][:, 1].copy()) if r["success"] else None
+    return Contender("pypower", run, p.ppc)
+
+
+def _safe(build, *a, **k):
+    try:
+        return build(*a, **k), None
+    except Exception as exc:
+        return None, f"{type(exc).__name__}: {exc}"[:300]
+
+
+def group(p: Problem, makers: list, reps: int, tol: float, label: str) -> dict:
+    cs, failed = [], {}
+    for name, make in makers:
+        c, err = _safe(make)
+        if c is None:
+            failed[name] = {"status": "error", "error": err}
+        else:
+            cs.append(c)
+    res = interleave(cs, p.draw, reps=reps, warmup=2, compare=answer_diff(p), tol=tol)
+    res["peers"].update(failed)
+    print(f"{p.name} {label}:\n{summary(res)}", flush=True)
+    return clean(res)
+
+
+def bench_case(name: str, reps: int, reps_cold: int, tol: float, socp: bool) -> dict:
+    p = Problem(name)
+    probe = p.opf()
+    out: dict = {"n_bus": p.case.n_bus, "n_dfacts": N_DFACTS,
+                 "dfacts_rows": [int(r) + 1 for r in p.rows], "our_solver": probe.solver,
+                 "tolerance": tol,
+                 "compare": "max(|df|/|f|, max|dpg|/sum(Pd)), objective = generation cost",
+                 "warm_means": "object built once; new D-FACTS set-points and loads every "
+                               "repetition (what the environment pays per microgrid and step)",
+                 "cold_means": "a fresh OPF object from in-memory case data + its first solve"}
+    out["warm"] = group(p, [
+        ("ours", lambda: our_opf(p, "ours")),
+        ("cvxpy_osqp", lambda: our_opf(p, "cvxpy_osqp", "OSQP", plain=True)),
+        ("cvxpy_clarabel", lambda: our_opf(p, "cvxpy_clarabel", "CLARABEL", plain=True)),
+        ("pandapower", lambda: pandapower_warm(p))], reps, tol, "warm")
+    out["warm_ac_check"] = group(p, [
+        ("ours", lambda: our_opf(p, "ours", ac_check=True)),
+        ("cvxpy_osqp", lambda: our_opf(p, "cvxpy_osqp", "OSQP", plain=True, ac_check=True)),
+        ("cvxpy_clarabel", lambda: our_opf(p, "cvxpy_clarabel", "CLARABEL", plain=True,
+                                           ac_check=True))], reps, tol, "warm + AC check")
+    out["warm_clarabel"] = group(p, [
+        ("ours", lambda: our_opf(p, "ours", "CLARABEL")),
+        ("cvxpy_clarabel", lambda: our_opf(p, "cvxpy_clarabel", "CLARABEL", plain=True))],
+        reps, tol, "warm, Clarabel on both sides")
+    out["cold"] = group(p, [("ours", lambda: ours_cold(p)),
+                            ("pandapower", lambda: pandapower_cold(p)),
+                            ("pypower", lambda: pypower_cold(p))], reps_cold, tol, "cold")
+    if socp:
+        # no peer re-solves our SOCP relaxation: its times stand alone (medians, harness)
+        s = SOCPOPF(p.case, dfacts=p.devices)
+        s.solve(ac_check=False)
+        res = interleave([Contender("ours", lambda x: s.solve(dx=x["dx"], pd_mw=x["pd"],
+                                                              qd_mvar=x["qd"],
+                                                              ac_check=False))],
+                         p.draw, reps=max(5, reps // 3), warmup=1)
+        out["socp_resolve"] = clean(res)["contenders"]["ours"]
+        res = interleave([Contender("ours", lambda x: SOCPOPF(p.case, dfacts=p.devices).solve(
+            dx=x["dx"], pd_mw=x["pd"], qd_mvar=x["qd"], ac_check=False))],
+            p.draw, reps=3, warmup=1)
+        out["socp_build_and_solve"] = clean(res)["contenders"]["ours"]
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", help="write the results to this file")
-    ap.add_argument("--repeat", type=int, default=30)
+    ap.add_argument("--reps", type=int, default=30)
+    ap.add_argument("--reps-cold", type=int, default=8)
     ap.add_argument("--cases", default="case30,case118,case300")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tol", type=float, default=1e-6)
+    ap.add_argument("--no-socp", action="store_true")
     args = ap.parse_args()
     quiet()
-    rng = np.random.default_rng(args.seed)
     results = {"benchmark": "opf", "machine": machine(), "cases": {}}
     for name in args.cases.split(","):
-        results["cases"][name] = bench_case(name, args.repeat, rng)
+        results["cases"][name] = bench_case(name, args.reps, args.reps_cold, args.tol,
+                                            not args.no_socp)
     write(args.json, results)
 
 
