@@ -1,90 +1,111 @@
-"""Environment speed: cluster steps per second on one core for both presets, the time split by
-stage, beside what one pandapower.runpp AC check of the same case costs.
+"""Environment speed: cluster steps per second on one core for both presets, their blocks
+interleaved in one process (ieee30, ieee118, ieee30, ...), wall and CPU time, the time split by
+stage.
 
-    python benchmarks/bench_env.py --json bench_env.json [--steps 480] [--repeat 3]
+    python benchmarks/bench_env.py --json benchmarks/results/bench_env.json
 
-Per preset: ``steps_per_s`` (random actions, after a first episode that fills the caches; the
-best of ``--repeat`` blocks of ``--steps`` steps, as ``timeit`` advises, because on a shared
-machine other processes only ever slow a block down; every block's rate is in
-``steps_per_s_blocks``), ``ms_per_step`` by stage in that block (``opf``, ``ac_check``,
-``estimation``, ``detector``, ``other``),
-``calibration_s`` (the warm-up), ``pandapower_runpp_ms`` (one AC power flow of the base case) and
-``pandapower_floor_steps_per_s`` (the rate an env built on pandapower could not exceed: one
-runpp per microgrid per step and nothing else).
+Per preset, after a first episode that fills the caches (``calibration_s`` is the detector's
+warm-up inside ``reset``), ``--repeat`` timed blocks of ``--steps`` steps with random actions:
+``steps_per_s`` is the mean over every timed step (all steps / all their wall time),
+``steps_per_s_cpu`` the same on this process's CPU time, ``block_steps_per_s`` the median and
+quartiles over the blocks (never the best block), and ``ms_per_step`` the mean time per step of
+each stage (``opf``, ``ac_check``, ``estimation``, ``detector``, ``other``) over all blocks.
+
+No peer: no other library provides this environment, and an earlier "pandapower env" figure
+here was never run (a bound computed from one ``runpp``); the per-stage peers are in
+``bench_opf.py`` (OPF, AC check), ``bench_powerflow.py`` and ``bench_estimation.py``.
 """
 
 from __future__ import annotations
 
+import argparse
 import os
+import time
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")        # one core, as the targets say
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import _pin  # noqa: F401  (thread variables before numpy)
+import numpy as np
+from _common import machine, quiet, write
+from harness import Contender, interleave
 
-import argparse  # noqa: E402
-import time  # noqa: E402
-
-import numpy as np  # noqa: E402
-from _common import machine, median_ms, quiet, to_ppc, write  # noqa: E402
-
-from fedrl.env import STAGES, make_env  # noqa: E402
+from fedrl.env import STAGES, make_env
 
 
-def bench(preset: str, steps: int, seed: int, repeat: int = 3) -> dict:
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    env = make_env(preset, seed=seed)
-    t0 = time.perf_counter()
-    env.reset(seed=seed)
-    calib = time.perf_counter() - t0
-    rng = np.random.default_rng(seed)
+class Runner:
+    def __init__(self, preset: str, steps: int, seed: int) -> None:
+        self.env = make_env(preset, seed=seed)
+        t0 = time.perf_counter()
+        self.env.reset(seed=seed)
+        self.calibration_s = time.perf_counter() - t0
+        self.rng = np.random.default_rng(seed)
+        self.steps = steps
+        self.blocks: list[dict] = []
+        self.run_steps(self.env.config.k_steps)        # fills the reference-cost cache
 
-    def episode_steps(n):
-        done = 0
-        while done < n:
+    def run_steps(self, n: int) -> None:
+        env = self.env
+        for _ in range(n):
             if not env.agents:
                 env.reset()
-            env.step({a: rng.uniform(env.action_space(a).low, env.action_space(a).high)
+            env.step({a: self.rng.uniform(env.action_space(a).low, env.action_space(a).high)
                       for a in env.agents})
-            done += 1
 
-    episode_steps(env.config.k_steps)                  # fills the reference-cost cache
-    blocks = []
-    for _ in range(repeat):
-        env.timings = dict.fromkeys(STAGES, 0.0)
-        t0 = time.perf_counter()
-        episode_steps(steps)
-        blocks.append((steps / (time.perf_counter() - t0), dict(env.timings)))
-    rate, timings = max(blocks, key=lambda b: b[0])
-    out = {"steps": steps, "steps_per_s": rate,
-           "steps_per_s_blocks": [b[0] for b in blocks], "calibration_s": calib,
-           "ms_per_step": {k: 1e3 * v / steps for k, v in timings.items()},
-           "n_microgrids": len(env.possible_agents)}
-    import pandapower as pp
-    from pandapower.converter.pypower import from_ppc
-    case = env.mgs[0].net.case
-    try:
-        net = from_ppc(to_ppc(case), f_hz=60, validate_conversion=False)
-        pp.runpp(net)
-        out["pandapower_runpp_ms"] = median_ms(lambda: pp.runpp(net), repeat=20)
-        out["pandapower_floor_steps_per_s"] = 1e3 / (out["pandapower_runpp_ms"]
-                                                     * out["n_microgrids"])
-    except Exception as exc:
-        out["pandapower_error"] = f"{type(exc).__name__}: {exc}"
-    return out
+    def block(self, _x) -> None:
+        self.env.timings = dict.fromkeys(STAGES, 0.0)
+        self.run_steps(self.steps)
+        self.blocks.append(dict(self.env.timings))
+
+
+def summarise(r: Runner, c: dict, warmup: int) -> dict:
+    wall = np.asarray(c["wall_s"])
+    cpu = np.asarray(c["cpu_s"])
+    timed = r.blocks[warmup:]
+    n = r.steps * len(timed)
+    rates = r.steps / wall
+    q25, med, q75 = np.percentile(rates, [25, 50, 75])
+    return {"steps_per_block": r.steps, "blocks": len(timed), "steps_timed": n,
+            "steps_per_s": float(n / wall.sum()), "steps_per_s_cpu": float(n / cpu.sum()),
+            "block_steps_per_s": {"median": float(med), "q25": float(q25), "q75": float(q75)},
+            "block_steps_per_s_cpu_median": float(np.median(r.steps / cpu)),
+            "ms_per_step": {k: 1e3 * sum(b[k] for b in timed) / n for k in STAGES},
+            "calibration_s": r.calibration_s, "n_microgrids": len(r.env.possible_agents)}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", help="write the results to this file")
-    ap.add_argument("--steps", type=int, default=480, help="steps per timed block")
-    ap.add_argument("--repeat", type=int, default=3, help="timed blocks (the best is reported)")
+    ap.add_argument("--steps", type=int, default=240, help="steps per timed block")
+    ap.add_argument("--repeat", type=int, default=5, help="timed blocks per preset")
     ap.add_argument("--presets", default="ieee30,ieee118")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-pin-core", action="store_true",
+                    help="do not pin the process to one CPU core")
     args = ap.parse_args()
     quiet()
-    results = {"benchmark": "environment", "machine": machine(), "presets": {}}
-    for name in args.presets.split(","):
-        results["presets"][name] = bench(name, args.steps, args.seed, args.repeat)
+    if hasattr(os, "sched_setaffinity") and not args.no_pin_core:
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    runners = {p: Runner(p, args.steps, args.seed) for p in args.presets.split(",")}
+    names = list(runners)
+    warmup = 1
+    wall: dict[str, list[float]] = {n: [] for n in names}
+    cpu: dict[str, list[float]] = {n: [] for n in names}
+
+    def timed(name):
+        def run(x):
+            c0, w0 = time.process_time(), time.perf_counter()
+            runners[name].block(x)
+            if x >= 0:
+                wall[name].append(time.perf_counter() - w0)
+                cpu[name].append(time.process_time() - c0)
+        return Contender(name, run)
+
+    # the harness interleaves the presets' blocks; each block's own clocks are kept above
+    res = interleave([timed(n) for n in names], lambda r: r, reps=args.repeat, warmup=warmup,
+                     ours=names[0])
+    results = {"benchmark": "environment", "machine": machine(),
+               "pinned_core": not args.no_pin_core, "order": res["order"], "presets": {}}
+    for n in names:
+        results["presets"][n] = summarise(runners[n], {"wall_s": wall[n], "cpu_s": cpu[n]},
+                                          warmup)
     write(args.json, results)
 
 
