@@ -8,18 +8,20 @@ process, answers checked; the SOCP build and re-solve beside.
 The problem of repetition ``r`` (seeded by ``r``): 12 D-FACTS devices on lines (branches with
 no transformer tap), evenly spread over the case, each at ``dx ~ U(-0.2, 0.2)`` (reactance
 ``x0 (1 + dx)``), and every bus's load scaled by ``U(0.95, 1.05)``. A peer's answer is
-compared with ours in every repetition: ``max(|f - f_ours| / |f_ours|, max |pg - pg_ours| /
-sum(Pd))`` (objective = generation cost, dispatch in MW) must stay within ``--tol`` (1e-6),
-else ``"mismatch"`` and no ratio.
+compared with ours in every repetition: the objective (generation cost) within 1e-6 relative
+and every generator's dispatch within 0.1 MW (solvers differ by ~0.02 MW along case300's flat
+cost directions at equal objectives); ``max_diff`` is in units of these tolerances (<= 1 is a
+match), else ``"mismatch"`` and no ratio.
 
 Groups (each a separate interleaved run):
 
 * ``warm``: ours ``DCOPF.solve(dx=, pd_mw=, ac_check=False)`` (OSQP, the default for these
   quadratic-cost cases) vs ``cvxpy_osqp`` / ``cvxpy_clarabel``: the same ``cp.Problem``
   (built once, DPP) with its parameters set and ``Problem.solve(solver, warm_start=True)``
-  (cvxpy's default settings; our input handling is shared by both sides) and pandapower
-  ``rundcopp`` on one net whose loads and line reactances are rewritten (pandapower has no
-  re-solve: every call rebuilds its problem);
+  (our input handling is shared by both sides; ``cvxpy_osqp`` gets our OSQP settings, so only
+  the path differs, ``cvxpy_osqp_cvxpy_defaults`` cvxpy's, ``cvxpy_clarabel`` cvxpy's) and
+  pandapower ``rundcopp`` on one net whose loads and line reactances are rewritten
+  (pandapower has no re-solve: every call rebuilds its problem);
 * ``warm_ac_check``: the same with our AC check of the dispatch on both sides (ours and the
   cvxpy peers, through ``DCOPF.solve(ac_check=True)``);
 * ``warm_clarabel``: ours compiled for Clarabel vs ``cvxpy_clarabel`` (solver against solver);
@@ -39,6 +41,9 @@ from _common import case_for, machine, quiet, to_ppc, write
 from harness import Contender, clean, interleave, summary
 
 from gridopt import DCOPF, SOCPOPF, DFactsLine
+from gridopt.opf.compiled import OSQP_DEFAULTS
+
+OSQP = dict(OSQP_DEFAULTS)        # the cvxpy peer gets our OSQP settings: only the path differs
 
 N_DFACTS = 12
 
@@ -67,27 +72,31 @@ class Problem:
         ppc["branch"][self.rows, 3] = self.x0 * (1 + x["dx"])
         return ppc
 
-    def opf(self, solver: str | None = None, plain: bool = False) -> DCOPF:
-        opf = DCOPF(self.case, dfacts=self.devices, solver=solver)
+    def opf(self, solver: str | None = None, plain: bool = False,
+            settings: dict | None = None) -> DCOPF:
+        opf = DCOPF(self.case, dfacts=self.devices, solver=solver, solver_settings=settings)
         if plain:          # cvxpy's own Problem.solve on the same DPP problem
             opf.compiled.fallback_reason = "benchmark peer: plain cvxpy Problem.solve"
         return opf
 
 
-def answer_diff(p: Problem):
-    total = float(np.sum(np.abs(p.pd0)))
-
-    def diff(ours, theirs) -> float:
-        if theirs is None:
-            return np.inf
-        f0, pg0 = ours
-        f1, pg1 = theirs
-        return max(abs(f1 - f0) / max(abs(f0), 1.0), float(np.max(np.abs(pg1 - pg0))) / total)
-    return diff
+TOL_OBJECTIVE = 1e-6      # relative
+TOL_PG_MW = 0.1           # per generator; flat cost directions leave solvers this much play
 
 
-def our_opf(p: Problem, name: str, solver=None, plain=False, ac_check=False) -> Contender:
-    opf = p.opf(solver, plain)
+def answer_diff(ours, theirs) -> float:
+    """``max(|df| / |f| / TOL_OBJECTIVE, max |dpg| / TOL_PG_MW)``: 1 is the tolerance."""
+    if theirs is None:
+        return np.inf
+    f0, pg0 = ours
+    f1, pg1 = theirs
+    return max(abs(f1 - f0) / max(abs(f0), 1.0) / TOL_OBJECTIVE,
+               float(np.max(np.abs(pg1 - pg0))) / TOL_PG_MW)
+
+
+def our_opf(p: Problem, name: str, solver=None, plain=False, ac_check=False,
+            settings=None) -> Contender:
+    opf = p.opf(solver, plain, settings)
     opf.solve(ac_check=False)
 
     def run(x):
@@ -202,7 +211,7 @@ def group(p: Problem, makers: list, reps: int, tol: float, label: str) -> dict:
             failed[name] = {"status": "error", "error": err}
         else:
             cs.append(c)
-    res = interleave(cs, p.draw, reps=reps, warmup=2, compare=answer_diff(p), tol=tol)
+    res = interleave(cs, p.draw, reps=reps, warmup=2, compare=answer_diff, tol=tol)
     res["peers"].update(failed)
     print(f"{p.name} {label}:\n{summary(res)}", flush=True)
     return clean(res)
@@ -214,18 +223,22 @@ def bench_case(name: str, reps: int, reps_cold: int, tol: float, socp: bool) -> 
     out: dict = {"n_bus": p.case.n_bus, "n_dfacts": N_DFACTS,
                  "dfacts_rows": [int(r) + 1 for r in p.rows], "our_solver": probe.solver,
                  "tolerance": tol,
-                 "compare": "max(|df|/|f|, max|dpg|/sum(Pd)), objective = generation cost",
+                 "compare": f"max(|df|/|f| / {TOL_OBJECTIVE:g}, max|dpg| / {TOL_PG_MW:g} MW);"
+                            " 1 is the tolerance; f = generation cost",
                  "warm_means": "object built once; new D-FACTS set-points and loads every "
                                "repetition (what the environment pays per microgrid and step)",
                  "cold_means": "a fresh OPF object from in-memory case data + its first solve"}
     out["warm"] = group(p, [
         ("ours", lambda: our_opf(p, "ours")),
-        ("cvxpy_osqp", lambda: our_opf(p, "cvxpy_osqp", "OSQP", plain=True)),
+        ("cvxpy_osqp", lambda: our_opf(p, "cvxpy_osqp", "OSQP", plain=True, settings=OSQP)),
+        ("cvxpy_osqp_cvxpy_defaults", lambda: our_opf(p, "cvxpy_osqp_cvxpy_defaults", "OSQP",
+                                                      plain=True)),
         ("cvxpy_clarabel", lambda: our_opf(p, "cvxpy_clarabel", "CLARABEL", plain=True)),
         ("pandapower", lambda: pandapower_warm(p))], reps, tol, "warm")
     out["warm_ac_check"] = group(p, [
         ("ours", lambda: our_opf(p, "ours", ac_check=True)),
-        ("cvxpy_osqp", lambda: our_opf(p, "cvxpy_osqp", "OSQP", plain=True, ac_check=True)),
+        ("cvxpy_osqp", lambda: our_opf(p, "cvxpy_osqp", "OSQP", plain=True, ac_check=True,
+                                       settings=OSQP)),
         ("cvxpy_clarabel", lambda: our_opf(p, "cvxpy_clarabel", "CLARABEL", plain=True,
                                            ac_check=True))], reps, tol, "warm + AC check")
     out["warm_clarabel"] = group(p, [
@@ -257,7 +270,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=30)
     ap.add_argument("--reps-cold", type=int, default=8)
     ap.add_argument("--cases", default="case30,case118,case300")
-    ap.add_argument("--tol", type=float, default=1e-6)
+    ap.add_argument("--tol", type=float, default=1.0, help="in units of the tolerances above")
     ap.add_argument("--no-socp", action="store_true")
     args = ap.parse_args()
     quiet()
