@@ -48,7 +48,10 @@ def table_rows(cases: dict) -> list[dict]:
     return rows
 
 
-def plot(rows: list[dict], path: str) -> None:
+def plot(rows: list[dict], path: str, clock: str = "cpu") -> None:
+    """Median time per solve against buses, log-log; CPU time by default (on a shared
+    machine a long call is preempted more often than a short one, which inflates the wall
+    time of the slower contender)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -56,11 +59,11 @@ def plot(rows: list[dict], path: str) -> None:
     colours = {"ours": "C0", "lightsim2grid": "C1", "pandapower": "C2"}
     for ax, label in zip(axes, ("warm", "cold")):
         for who, col in colours.items():
-            pts = [(r["n_bus"], r[f"{who}_{label}_wall_ms"]) for r in rows
-                   if f"{who}_{label}_wall_ms" in r and (who == "ours" or
+            pts = [(r["n_bus"], r[f"{who}_{label}_{clock}_ms"]) for r in rows
+                   if f"{who}_{label}_{clock}_ms" in r and (who == "ours" or
                                                          f"{who}_{label}_status" not in r)]
-            bad = [(r["n_bus"], r[f"{who}_{label}_wall_ms"]) for r in rows
-                   if f"{who}_{label}_status" in r and f"{who}_{label}_wall_ms" in r]
+            bad = [(r["n_bus"], r[f"{who}_{label}_{clock}_ms"]) for r in rows
+                   if f"{who}_{label}_status" in r and f"{who}_{label}_{clock}_ms" in r]
             if pts:
                 xs, ys = zip(*pts)
                 ax.loglog(xs, ys, "o-", color=col, label=who)
@@ -68,7 +71,7 @@ def plot(rows: list[dict], path: str) -> None:
                 xs, ys = zip(*bad)
                 ax.loglog(xs, ys, "x", color=col, ms=9, label=f"{who}: answer differs")
         ax.set_xlabel("buses")
-        ax.set_title(f"AC power flow, {label} (median wall time)")
+        ax.set_title(f"AC power flow, {label} (median {clock} time)")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("ms per solve")
     axes[0].legend(fontsize=8)
@@ -85,8 +88,14 @@ def main() -> None:
     ap.add_argument("--cases", default=CASES)
     ap.add_argument("--peers", default="lightsim2grid,pandapower")
     ap.add_argument("--tol", type=float, default=1e-6)
+    ap.add_argument("--replot", metavar="JSON", help="only redraw --png from this result file")
     args = ap.parse_args()
     quiet()
+    if args.replot:
+        import json
+        with open(args.replot) as fh:
+            plot(json.load(fh)["table"], args.png)
+        return
     from _common import case_for
     cases = {}
     for name in args.cases.split(","):
