@@ -4,15 +4,23 @@
 from __future__ import annotations
 
 import json
+import os
+import platform
 import warnings
 from pathlib import Path
 
-import _pin  # noqa: F401  (thread variables before numpy)
+import numpy as np
 
 
 def machine() -> dict:
-    from harness import machine as _machine
-    return _machine()
+    """Versions and cores (the harness's ``harness.machine`` adds the thread pinning and load;
+    this one pins nothing, for the benchmarks that choose their own threads)."""
+    import cvxpy
+    import scipy
+    return {"python": platform.python_version(), "platform": platform.platform(),
+            "cpu_count": os.cpu_count(), "numpy": np.__version__, "scipy": scipy.__version__,
+            "cvxpy": cvxpy.__version__,
+            "omp_threads": os.environ.get("OMP_NUM_THREADS", "unset")}
 
 
 def write(path: str | None, payload: dict) -> None:

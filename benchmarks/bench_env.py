@@ -24,8 +24,8 @@ import time
 
 import _pin  # noqa: F401  (thread variables before numpy)
 import numpy as np
-from _common import machine, quiet, write
-from harness import Contender, interleave
+from _common import quiet, write
+from harness import Contender, interleave, machine
 
 from fedrl.env import STAGES, make_env
 

@@ -31,8 +31,8 @@ import argparse
 import _pin  # noqa: F401  (thread variables before numpy)
 import numpy as np
 import scipy.sparse.linalg as spla
-from _common import case_for, machine, quiet, to_ppc, write
-from harness import Contender, clean, interleave, summary
+from _common import case_for, quiet, to_ppc, write
+from harness import Contender, clean, interleave, machine, summary
 
 from detection import (
     ACStateEstimator,

@@ -37,8 +37,8 @@ import copy
 
 import _pin  # noqa: F401  (thread variables before numpy)
 import numpy as np
-from _common import case_for, machine, quiet, to_ppc, write
-from harness import Contender, clean, interleave, summary
+from _common import case_for, quiet, to_ppc, write
+from harness import Contender, clean, interleave, machine, summary
 
 from gridopt import DCOPF, SOCPOPF, DFactsLine
 from gridopt.opf.compiled import OSQP_DEFAULTS

@@ -36,8 +36,8 @@ import copy
 
 import _pin  # noqa: F401  (thread variables before numpy)
 import numpy as np
-from _common import case_for, machine, quiet, to_ppc, write
-from harness import Contender, clean, interleave, summary
+from _common import case_for, quiet, to_ppc, write
+from harness import Contender, clean, interleave, machine, summary
 
 from gridopt import ACPowerFlow, Network
 

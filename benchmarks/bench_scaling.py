@@ -14,8 +14,9 @@ from __future__ import annotations
 import argparse
 
 import _pin  # noqa: F401  (thread variables before numpy)
-from _common import machine, quiet, write
+from _common import quiet, write
 from bench_powerflow import MAX_IT, TOL, bench_case
+from harness import machine
 
 CASES = "case9,case30,case118,case300,case1354pegase,case2869pegase,case9241pegase"
 

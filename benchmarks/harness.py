@@ -86,9 +86,13 @@ def verdict(diffs: Sequence[float], tol: float, error: str | None = None) -> dic
             out["max_diff"] = _finite_or_str(max(float(d) if math.isfinite(d) else math.inf
                                                  for d in diffs))
         return out
-    worst = max((float(d) if math.isfinite(float(d)) else math.inf for d in diffs),
-                default=math.inf)
-    return {"status": "ok" if worst <= tol else "mismatch", "max_diff": _finite_or_str(worst)}
+    clean_d = [float(d) if math.isfinite(float(d)) else math.inf for d in diffs]
+    worst = max(clean_d, default=math.inf)
+    out = {"status": "ok" if worst <= tol else "mismatch", "max_diff": _finite_or_str(worst)}
+    if clean_d:
+        out["worst_repetition"] = int(np.argmax(clean_d))
+        out["repetitions_outside_tol"] = int(sum(d > tol for d in clean_d))
+    return out
 
 
 def interleave(contenders: Sequence[Contender], draw: Callable[[int], Any], *, reps: int,

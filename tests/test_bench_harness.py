@@ -95,6 +95,7 @@ def test_mismatch_gets_no_ratio_and_reports_max_difference():
     off = res["peers"]["off"]
     assert off["status"] == "mismatch"                 # one bad repetition is enough
     assert off["max_diff"] == pytest.approx(0.5)
+    assert off["worst_repetition"] == 2 and off["repetitions_outside_tol"] == 1
     assert not any(k.startswith("ratio") for k in off)
 
 
