@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from gridopt.network import Network
+from gridopt.network import Admittances, Network
 from gridopt.sparse_util import FixedPattern
 
 CHANNEL_KINDS = ("p_inj", "q_inj", "p_from", "q_from", "p_to", "q_to", "vm")
@@ -144,11 +144,16 @@ class ACMeasurementModel:
         self._off = off
 
     def set_reactance(self, x: np.ndarray | None) -> None:
-        """Use in-service reactances ``x`` (default: the case's) from now on."""
-        prev = getattr(self, "ybus", None)
-        out = (self.ybus, self.yf, self.yt) if prev is not None else None
-        self.ybus, self.yf, self.yt = self.net.admittance(x, out=out)
-        self.yff, self.yft, self.ytf, self.ytt = self.net.branch_admittances(x)
+        """Use in-service reactances ``x`` (default: the case's) from now on: the entries of
+        the branches whose reactance changed are refilled
+        (:class:`~gridopt.network.Admittances`)."""
+        adm = getattr(self, "_adm", None)
+        if adm is None:
+            adm = self._adm = Admittances(self.net, x)
+            self.ybus, self.yf, self.yt = adm.ybus, adm.yf, adm.yt
+            self.yff, self.yft, self.ytf, self.ytt = adm.yff, adm.yft, adm.ytf, adm.ytt
+        else:
+            adm.set(x)
 
     # ------------------------------------------------------------------ state <-> voltage
     def state_from_voltage(self, v: np.ndarray) -> np.ndarray:
@@ -253,13 +258,33 @@ class DCMeasurementModel:
         self.pattern = FixedPattern(np.concatenate(rows), np.concatenate(cols),
                                     np.concatenate(src), np.concatenate(coef),
                                     (self.m, self.nonref.size), net.n_branch)
+        # z0 is linear in the branch flows at theta = va_ref e_ref: pf_l = b_l (a_l va_ref -
+        # shift_l), a_l = +1 / -1 where the reference is branch l's from / to end; injections
+        # are the incidence-weighted sums of those flows (see offset())
+        self._a_ref = (f == self.ref).astype(float) - (t == self.ref).astype(float)
+        lines = np.arange(net.n_branch)
+        inc = sp.csr_matrix((np.r_[np.ones(lines.size), -np.ones(lines.size)],
+                             (np.r_[f, t], np.r_[lines, lines])), shape=(net.n_bus, net.n_branch))
+        eye = sp.eye(net.n_branch, format="csr")
+        self._offset_map = sp.vstack([inc[inj], eye[channels.p_from], -eye[channels.p_to]],
+                                     format="csr")
 
     def H(self, x: np.ndarray | None = None) -> sp.csr_matrix:
         """``dz/dtheta`` for in-service reactances ``x`` (default the case's)."""
         return self.pattern.matrix(self.net.dc_susceptance(x))
 
     def offset(self, x: np.ndarray | None = None, va_ref: float = 0.0) -> np.ndarray:
-        """``z0``: the phase-shifter injections and the reference angle's contribution."""
+        """``z0``: the phase-shifter injections and the reference angle's contribution.
+
+        MATPOWER's ``Bbus theta + Pbusinj`` and ``Bf theta + Pfinj`` at ``theta = va_ref e_ref``,
+        computed as one fixed linear map of the branch flows ``b (a_ref va_ref - shift)``
+        (no B-matrix is built: a D-FACTS change costs one sparse mat-vec)."""
+        b = self.net.dc_susceptance(x)
+        return self._offset_map @ (b * (self._a_ref * va_ref - self.net.shift_rad))
+
+    def offset_rebuilt(self, x: np.ndarray | None = None, va_ref: float = 0.0) -> np.ndarray:
+        """:meth:`offset` from MATPOWER's B-matrices built anew (the reference it is tested
+        against)."""
         net, c = self.net, self.channels
         bbus, bf, pbusinj, pfinj = net.dc_matrices(x)
         th = np.zeros(net.n_bus)

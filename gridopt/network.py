@@ -24,7 +24,7 @@ from scipy.sparse.csgraph import connected_components
 from gridopt import idx
 from gridopt.cases.case import Case
 from gridopt.errors import CaseDataError, NetworkError
-from gridopt.sparse_util import FixedPattern
+from gridopt.sparse_util import FixedPattern, PartialRefill, branch_refill_kernel
 
 # MATPOWER's OPF ignores branch ratings at or above 1e10 MVA (opf_setup); so do ours, and so
 # does an infinite rating (MATPOWER's 0 = unlimited)
@@ -214,14 +214,19 @@ class Network:
                                            np.ones(2 * nl), (nl, nb), 2 * nl)
 
     # ------------------------------------------------------------------ matrices
-    def branch_admittances(self, x: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
-        """Per-branch ``(Yff, Yft, Ytf, Ytt)`` of the pi model for reactances ``x`` (p.u.)."""
+    def branch_admittances(self, x: np.ndarray | None = None,
+                           which: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """Per-branch ``(Yff, Yft, Ytf, Ytt)`` of the pi model for reactances ``x`` (p.u.);
+        with ``which`` (branch positions) only those branches', ``x`` still of every branch."""
         x = self.x0 if x is None else x
-        ys = 1.0 / (self.r + 1j * x)
-        ytt = ys + 0.5j * self.b_charging
-        yff = ytt / (self.tap * np.conj(self.tap))
-        yft = -ys / np.conj(self.tap)
-        ytf = -ys / self.tap
+        r, b, tap = self.r, self.b_charging, self.tap
+        if which is not None:
+            r, b, tap, x = r[which], b[which], tap[which], np.asarray(x)[which]
+        ys = 1.0 / (r + 1j * x)
+        ytt = ys + 0.5j * b
+        yff = ytt / (tap * np.conj(tap))
+        yft = -ys / np.conj(tap)
+        ytf = -ys / tap
         return yff, yft, ytf, ytt
 
     def admittance(self, x: np.ndarray | None = None,
@@ -239,6 +244,21 @@ class Network:
         yf = self.branch_pattern.matrix(np.r_[yff, yft], o[1])
         yt = self.branch_pattern.matrix(np.r_[ytf, ytt], o[2])
         return ybus, yf, yt
+
+    @functools.cached_property
+    def _ybus_refill(self) -> PartialRefill:
+        """Which ``Ybus`` entries each branch's admittances reach (see :class:`Admittances`)."""
+        nl = self.n_branch
+        return PartialRefill(self.ybus_pattern,
+                             np.c_[np.arange(nl), np.arange(nl) + nl, np.arange(nl) + 2 * nl,
+                                   np.arange(nl) + 3 * nl])
+
+    @functools.cached_property
+    def _branch_positions_yf(self) -> tuple[np.ndarray, np.ndarray]:
+        """Data positions of ``(l, f_l)`` and ``(l, t_l)`` in the ``Yf``/``Yt`` pattern."""
+        lines = np.arange(self.n_branch)
+        bp = self.branch_pattern
+        return bp.position(lines, self.f), bp.position(lines, self.t)
 
     def dc_susceptance(self, x: np.ndarray | None = None) -> np.ndarray:
         """DC branch susceptances ``b = 1 / (x * ratio)`` (MATPOWER's ``makeBdc``)."""
@@ -284,3 +304,71 @@ class Network:
         # the last generator listed at a bus sets its voltage, as in MATPOWER
         v0[self.gen_bus[k]] = vg[k] * np.exp(1j * np.angle(v0[self.gen_bus[k]]))
         return v0
+
+
+class Admittances:
+    """``Ybus``, ``Yf``, ``Yt`` and the per-branch ``(Yff, Yft, Ytf, Ytt)`` of a network at
+    reactances ``x``, kept up to date by :meth:`set`.
+
+    A D-FACTS step changes the reactances of a few branches: :meth:`set` then recomputes those
+    branches' admittances and only the matrix entries they reach (each from its whole row of
+    the pattern's linear map, so every entry equals what :meth:`Network.admittance` gives, to
+    the last bit). The matrices and arrays are refilled in place: references to them stay
+    valid and follow every :meth:`set`. The other branch data (resistance, charging, taps)
+    are the network's at construction.
+    """
+
+    #: above this fraction of changed branches everything is refilled at once
+    PARTIAL_FRACTION = 0.25
+
+    def __init__(self, net: Network, x: np.ndarray | None = None) -> None:
+        self.net = net
+        self.x = np.array(net.x0 if x is None else x, float)
+        self.yff, self.yft, self.ytf, self.ytt = net.branch_admittances(self.x)
+        self._values = np.concatenate([self.yff, self.yft, self.ytf, self.ytt, net.ysh])
+        self.ybus, self.yf, self.yt = net.admittance(self.x)
+        self._mark = np.zeros(self.ybus.nnz, np.int8)
+        # the branch data the refill reads, contiguous (the network's, at construction)
+        self._r, self._b = net.r.copy(), net.b_charging.copy()
+        self._tap_re, self._tap_im = net.tap.real.copy(), net.tap.imag.copy()
+
+    def set(self, x: np.ndarray | None) -> bool:
+        """Follow reactances ``x`` (``None``: the case's); returns whether anything changed."""
+        net = self.net
+        x = net.x0 if x is None else np.asarray(x, float)
+        if x.shape != self.x.shape:
+            raise NetworkError(f"x has {x.size} entries, the network {self.x.size} in-service "
+                               "branches")
+        nl = net.n_branch
+        kernel = branch_refill_kernel()
+        if kernel is not None:
+            refill = net._ybus_refill
+            pf, pt = net._branch_positions_yf
+            n = kernel(x, self.x, self._r, self._b, self._tap_re, self._tap_im, self.yff,
+                       self.yft, self.ytf, self.ytt,
+                       self._values, self.yf.data, self.yt.data, pf, pt, refill._g_ptr,
+                       refill._g_pos, refill.indptr, refill.indices, refill.coef,
+                       self.ybus.data, self._mark, int(self.PARTIAL_FRACTION * nl))
+            if n <= self.PARTIAL_FRACTION * nl:
+                return n > 0
+        changed = np.flatnonzero(x != self.x)
+        if changed.size == 0:
+            return False
+        if changed.size > self.PARTIAL_FRACTION * nl:
+            yff, yft, ytf, ytt = net.branch_admittances(x)
+            self.yff[:], self.yft[:], self.ytf[:], self.ytt[:] = yff, yft, ytf, ytt
+            self._values[:4 * nl] = np.concatenate([yff, yft, ytf, ytt])
+            net.admittance(x, out=(self.ybus, self.yf, self.yt))
+        else:
+            parts = net.branch_admittances(x, changed)
+            for k, (arr, new) in enumerate(zip((self.yff, self.yft, self.ytf, self.ytt), parts)):
+                arr[changed] = new
+                self._values[k * nl + changed] = new
+            pf, pt = net._branch_positions_yf
+            self.yf.data[pf[changed]] = parts[0]
+            self.yf.data[pt[changed]] = parts[1]
+            self.yt.data[pf[changed]] = parts[2]
+            self.yt.data[pt[changed]] = parts[3]
+            net._ybus_refill.refill(self.ybus.data, self._values, changed)
+        self.x[:] = x
+        return True

@@ -29,7 +29,7 @@ from gridopt.cases.case import Case
 from gridopt.errors import NetworkError
 from gridopt.fastlu import AVAILABLE as FAST_LU
 from gridopt.fastlu import PIVOT_RTOL, FixedPatternLU
-from gridopt.network import BusTypes, Network, bus_types
+from gridopt.network import Admittances, BusTypes, Network, bus_types
 
 
 class NewtonRaphson:
@@ -222,8 +222,7 @@ class ACPowerFlow:
         self._nr: dict[tuple, NewtonRaphson] = {}
         self._types: dict[tuple, BusTypes] = {}
         self._masks: dict[tuple, np.ndarray] = {}
-        self._x: np.ndarray | None = None
-        self._y = network.admittance()
+        self._adm = Admittances(network)
 
     def _solver(self, types: BusTypes) -> NewtonRaphson:
         key = (types.ref.tobytes(), types.pv.tobytes())
@@ -246,13 +245,11 @@ class ACPowerFlow:
         return mask
 
     def _admittance(self, x: np.ndarray | None) -> tuple[sp.csr_matrix, ...]:
-        """``(Ybus, Yf, Yt)`` for reactances ``x``, recomputed only when ``x`` changes."""
-        same = (x is None and self._x is None) or (
-            x is not None and self._x is not None and np.array_equal(x, self._x))
-        if not same:
-            self._y = self.net.admittance(x, out=self._y)    # refilled in place
-            self._x = None if x is None else np.array(x, float)
-        return self._y
+        """``(Ybus, Yf, Yt)`` for reactances ``x``: only the entries of branches whose
+        reactance changed since the last call are recomputed (:class:`Admittances`)."""
+        a = self._adm
+        a.set(x)
+        return a.ybus, a.yf, a.yt
 
     def solve(self, *, pg: np.ndarray | None = None, qg: np.ndarray | None = None,
               vg: np.ndarray | None = None, pd: np.ndarray | None = None,

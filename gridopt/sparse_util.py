@@ -58,3 +58,175 @@ class FixedPattern:
             out.data[:] = data
             return out
         return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+
+def _rows_matvec_numpy(indptr: np.ndarray, indices: np.ndarray, coef: np.ndarray,
+                       rows: np.ndarray, values: np.ndarray, out: np.ndarray) -> None:
+    """``out[r] = sum_k coef[k] * values[indices[k]]`` over row ``r``'s entries, for ``rows``
+    (numpy; the order of the sum may differ from a CSR mat-vec's in the last bit)."""
+    starts, stops = indptr[rows], indptr[rows + 1]
+    lens = stops - starts
+    if lens.sum() == 0:
+        out[rows] = 0.0
+        return
+    k = np.repeat(starts - np.r_[0, np.cumsum(lens)[:-1]], lens) + np.arange(lens.sum())
+    seg = np.repeat(np.arange(rows.size), lens)
+    terms = coef[k] * values[indices[k]]
+    acc = np.zeros(rows.size, dtype=terms.dtype)
+    np.add.at(acc, seg, terms)
+    out[rows] = acc
+
+
+_ROWS_KERNEL = None
+
+
+def _rows_kernel():
+    """The compiled row mat-vec (numba), or the numpy one without numba. The compiled loop
+    sums each row's entries in their stored order from 0, as scipy's CSR mat-vec does, so a
+    refilled entry equals the full product's to the last bit."""
+    global _ROWS_KERNEL
+    if _ROWS_KERNEL is None:
+        try:
+            import numba
+        except ImportError:                      # pragma: no cover - numba is a dependency
+            _ROWS_KERNEL = _rows_matvec_numpy
+            return _ROWS_KERNEL
+
+        @numba.njit(cache=True, nogil=True)
+        def rows_matvec(indptr, indices, coef, rows, values, out):  # pragma: no cover - jitted
+            for i in range(rows.size):
+                r = rows[i]
+                acc = 0.0          # unified with the values' type (complex: 0j)
+                for p in range(indptr[r], indptr[r + 1]):
+                    acc += coef[p] * values[indices[p]]
+                out[r] = acc
+        _ROWS_KERNEL = rows_matvec
+    return _ROWS_KERNEL
+
+
+class PartialRefill:
+    """Refill a :class:`FixedPattern`'s value array where only some of its values changed.
+
+    ``groups[g]`` lists the value indices that change together (a branch's four admittances,
+    say); :meth:`refill` recomputes only the data positions one of the changed groups reaches,
+    each from its whole row of the pattern's map, so that it equals :meth:`FixedPattern.data`
+    there (the other positions did not move).
+    """
+
+    def __init__(self, pattern: FixedPattern, groups: list[np.ndarray] | np.ndarray) -> None:
+        m = pattern.map.tocsc()
+        m.sort_indices()
+        self.indptr = np.asarray(pattern.map.indptr, np.int64)
+        self.indices = np.asarray(pattern.map.indices, np.int64)
+        self.coef = np.asarray(pattern.map.data, float)
+        groups = [np.atleast_1d(np.asarray(g, np.int64)) for g in groups]
+        # the data positions of every group: rows of the map with an entry in its columns
+        reach = []
+        for g in groups:
+            pos = np.concatenate([m.indices[m.indptr[c]:m.indptr[c + 1]] for c in g]) \
+                if g.size else np.zeros(0, np.int64)
+            reach.append(np.unique(pos).astype(np.int64))
+        self._g_ptr = np.r_[0, np.cumsum([r.size for r in reach])].astype(np.int64)
+        self._g_pos = np.concatenate(reach) if reach else np.zeros(0, np.int64)
+        self.n_groups = len(groups)
+
+    def positions(self, changed: np.ndarray) -> np.ndarray:
+        """Sorted data positions reached by the ``changed`` groups."""
+        if changed.size == 1:
+            c = int(changed[0])
+            return self._g_pos[self._g_ptr[c]:self._g_ptr[c + 1]]
+        parts = [self._g_pos[self._g_ptr[c]:self._g_ptr[c + 1]] for c in changed]
+        return np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
+
+    def refill(self, data: np.ndarray, values: np.ndarray, changed: np.ndarray) -> None:
+        """Recompute ``data`` (the pattern's value array for the old values) in place for
+        ``values``, of which only the groups ``changed`` differ from the old ones."""
+        rows = self.positions(np.asarray(changed, np.int64))
+        if rows.size:
+            _rows_kernel()(self.indptr, self.indices, self.coef, rows, values, data)
+
+
+_BRANCH_KERNEL = None
+
+
+def branch_refill_kernel():
+    """The compiled refill of :class:`gridopt.network.Admittances` (numba), or None without
+    numba. One call finds the branches whose reactance changed, recomputes their pi-model
+    admittances with numpy's own complex arithmetic (products ``(ar br - ai bi, ar bi + ai
+    br)``, Smith's division scaled by ``1 / (c + d r)``), scatters them into the branch
+    arrays, ``Yf`` and ``Yt``, and recomputes the ``Ybus`` entries they reach from their whole
+    rows of the pattern's map; it returns how many branches changed."""
+    global _BRANCH_KERNEL
+    if _BRANCH_KERNEL is None:
+        try:
+            import numba
+        except ImportError:                      # pragma: no cover - numba is a dependency
+            return None
+
+        @numba.njit(cache=True, nogil=True)
+        def cdiv(ar, ai, br, bi):  # pragma: no cover - jitted
+            abr, abi = abs(br), abs(bi)
+            if abr >= abi:
+                if abr == 0 and abi == 0:
+                    return ar / abr, ai / abr
+                rat = bi / br
+                scl = 1.0 / (br + bi * rat)
+                return (ar + ai * rat) * scl, (ai - ar * rat) * scl
+            rat = br / bi
+            scl = 1.0 / (bi + br * rat)
+            return (ar * rat + ai) * scl, (ai * rat - ar) * scl
+
+        @numba.njit(cache=True, nogil=True)
+        def refill(x, x_old, r, bch, tap_re, tap_im, yff, yft, ytf, ytt, values, yf, yt,
+                   pf, pt, g_ptr, g_pos, m_indptr, m_indices, m_coef, ybus, mark,
+                   max_changed):  # pragma: no cover - jitted
+            nl = x.size
+            n = 0
+            for j in range(nl):
+                if x[j] != x_old[j]:
+                    n += 1
+            if n == 0 or n > max_changed:
+                return n
+            n_rows = 0
+            for j in range(nl):
+                if x[j] == x_old[j]:
+                    continue
+                # ys = 1 / (r + 1j x); ytt = ys + 0.5j b; yff = ytt / (tap conj(tap));
+                # yft = -ys / conj(tap); ytf = -ys / tap  (Network.branch_admittances)
+                ysr, ysi = cdiv(1.0, 0.0, r[j], x[j])
+                tr, ti = tap_re[j], tap_im[j]
+                tttr, ttti = ysr, ysi + 0.5 * bch[j]
+                dr = tr * tr - ti * (-ti)
+                di = tr * (-ti) + ti * tr
+                ffr, ffi = cdiv(tttr, ttti, dr, di)
+                ftr, fti = cdiv(-ysr, -ysi, tr, -ti)
+                tfr, tfi = cdiv(-ysr, -ysi, tr, ti)
+                yff[j] = complex(ffr, ffi)
+                yft[j] = complex(ftr, fti)
+                ytf[j] = complex(tfr, tfi)
+                ytt[j] = complex(tttr, ttti)
+                values[j] = yff[j]
+                values[nl + j] = yft[j]
+                values[2 * nl + j] = ytf[j]
+                values[3 * nl + j] = ytt[j]
+                yf[pf[j]] = yff[j]
+                yf[pt[j]] = yft[j]
+                yt[pf[j]] = ytf[j]
+                yt[pt[j]] = ytt[j]
+                x_old[j] = x[j]
+                for k in range(g_ptr[j], g_ptr[j + 1]):
+                    p = g_pos[k]
+                    if mark[p] == 0:
+                        mark[p] = 1
+                        n_rows += 1
+            for p in range(mark.size):
+                if mark[p] == 0:
+                    continue
+                mark[p] = 0
+                acc = 0j
+                for q in range(m_indptr[p], m_indptr[p + 1]):
+                    acc += m_coef[q] * values[m_indices[q]]
+                ybus[p] = acc
+            return n
+        _BRANCH_KERNEL = refill
+    return _BRANCH_KERNEL

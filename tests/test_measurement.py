@@ -78,3 +78,41 @@ def test_dc_model_rejects_reactive_channels():
     net = Network(load_case("case30"))
     with pytest.raises(ValueError, match="only p_inj"):
         DCMeasurementModel(net, MeasurementSet(vm=[1, 2]))
+
+
+@pytest.mark.parametrize("name", ["case30", "case118"])
+def test_dc_offset_linear_map_equals_the_b_matrices(name):
+    """z0 by the precomputed linear map in the branch susceptances equals MATPOWER's
+    Bbus theta + Pbusinj / Bf theta + Pfinj built anew, to 1e-12, on random reactance changes,
+    reference angles and phase shifters (set on a few branches here)."""
+    case = load_case(name)
+    case.branch[[2, 7, 11], 9] = [5.0, -3.0, 10.0]         # SHIFT (degrees)
+    net = Network(case)
+    chans = MeasurementSet(p_inj=np.arange(net.n_bus), p_from=np.arange(net.n_branch),
+                           p_to=np.arange(0, net.n_branch, 3))
+    model = DCMeasurementModel(net, chans)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x = net.x0 * (1 + rng.uniform(-0.3, 0.3, net.n_branch))
+        va = float(rng.uniform(-1.0, 1.0))
+        want = model.offset_rebuilt(x, va)
+        np.testing.assert_allclose(model.offset(x, va), want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(model.offset(), model.offset_rebuilt(), rtol=0, atol=1e-12)
+
+
+def test_ac_model_set_reactance_follows_changes_like_a_new_model():
+    """The AC model refills only the changed branches' entries: h and the Jacobian after a
+    sequence of set_reactance calls equal those of a model built at the final reactances."""
+    net = Network(load_case("case118"))
+    chans = MeasurementSet.full_ac(net)
+    model = ACMeasurementModel(net, chans)
+    rng = np.random.default_rng(5)
+    v = run_ac_pf(net).v
+    for _ in range(10):
+        x = net.x0.copy()
+        d = rng.choice(net.n_branch, 8, replace=False)
+        x[d] *= rng.uniform(0.7, 1.3, d.size)
+        model.set_reactance(x)
+        fresh = ACMeasurementModel(net, chans, x)
+        np.testing.assert_array_equal(model.h(v), fresh.h(v))
+        np.testing.assert_array_equal(model.jacobian(v).data, fresh.jacobian(v).data)

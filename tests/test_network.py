@@ -7,7 +7,7 @@ import pytest
 from conftest import matpower_case, to_ppc
 from pypower.api import ext2int, makeBdc, makeYbus
 
-from gridopt import Network, NetworkError
+from gridopt import Network, NetworkError, load_case
 
 
 def _with_outages(case):
@@ -64,3 +64,34 @@ def test_branch_positions_reject_bad_rows():
         net.branch_positions([3])
     with pytest.raises(NetworkError, match="does not exist"):
         net.branch_positions([99])
+
+
+@pytest.mark.parametrize("name", ["case30", "case118", "case300"])
+def test_admittances_refill_equals_the_rebuilt_matrices(name):
+    """Admittances.set recomputes only the entries of the branches whose reactance changed
+    (D-FACTS): after any sequence of random changes (a few branches, or most of them: the full
+    refill) every matrix and branch array equals Network.admittance's rebuild to the last bit
+    (well within the 1e-12 the issue asks), transformers with taps and shifts included."""
+    from gridopt.network import Admittances
+    net = Network(matpower_case(name) if name == "case300" else load_case(name))
+    adm = Admittances(net)
+    ybus, yf, yt = adm.ybus, adm.yf, adm.yt          # refilled in place: references follow
+    rng = np.random.default_rng(7)
+    nl = net.n_branch
+    for trial in range(60):
+        x = net.x0.copy()
+        k = rng.integers(1, 12) if trial % 10 else rng.integers(nl // 2, nl)
+        d = rng.choice(nl, k, replace=False)
+        x[d] *= rng.uniform(0.5, 1.5, d.size)
+        changed = adm.set(x)
+        assert changed and not adm.set(x)             # a repeat changes nothing
+        ref = net.admittance(x)
+        for got, want in zip((ybus, yf, yt), ref):
+            assert abs(got - want).max() <= 1e-12 * abs(want).max()
+            np.testing.assert_array_equal(got.data, want.data)
+        for got, want in zip((adm.yff, adm.yft, adm.ytf, adm.ytt), net.branch_admittances(x)):
+            np.testing.assert_array_equal(got, want)
+    adm.set(None)                                     # back to the case's reactances
+    np.testing.assert_array_equal(ybus.data, net.admittance()[0].data)
+    with pytest.raises(NetworkError, match="entries"):
+        adm.set(np.ones(nl + 1))

@@ -240,6 +240,7 @@ class CompiledProblem:
         # these and then updates, and solves exactly as the original does
         self._clarabel_setup: tuple | None = None
         self._refine_on_failure = "iterative_refinement_enable" not in self.settings
+        self.last_outcome: SolveOutcome | None = None     # what the last solve returned
 
     # ------------------------------------------------------------------ compilation
     def _compile(self) -> None:
@@ -373,6 +374,7 @@ class CompiledProblem:
         state = self.__dict__.copy()
         state["_clarabel"] = None
         state["_osqp"] = None
+        state["last_outcome"] = None
         return state
 
     def reset_solver(self) -> None:
@@ -392,6 +394,10 @@ class CompiledProblem:
         and a "solved" answer that is not finite return ``status = "solver_error"`` with a
         ``message`` (the solver object is then set up afresh at the next solve).
         """
+        self.last_outcome = out = self._solve()
+        return out
+
+    def _solve(self) -> SolveOutcome:
         t0 = time.perf_counter()
         try:
             if self.fallback_reason is not None:
