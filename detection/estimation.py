@@ -22,6 +22,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.linalg import lapack
 from scipy.stats import chi2
 
 from detection.errors import UnobservableError
@@ -95,6 +96,16 @@ def _unobservable(meter: Meter, Hw: np.ndarray, n_state_cols: np.ndarray) -> Uno
         buses=numbers)
 
 
+def _cho_solve(factor: tuple[np.ndarray, bool], b: np.ndarray,
+               check_finite: bool = False) -> np.ndarray:
+    """``cho_solve(factor, b, check_finite=False)`` through LAPACK's potrs directly (the same
+    call, without the wrapper's checks: a real share of a small solve)."""
+    x, info = lapack.dpotrs(factor[0], b, lower=int(factor[1]))
+    if info != 0:                                    # pragma: no cover - an illegal argument
+        raise ValueError(f"potrs: illegal value in argument {-info}")
+    return x
+
+
 class DCStateEstimator:
     """Linear WLS on the DC model; refactorises only when the reactances change."""
 
@@ -134,11 +145,12 @@ class DCStateEstimator:
         gvals = self._gain.values(data, self.w ** 2)
         G = np.zeros((self.meter.n, self.meter.n))
         G[self._gain.indices, self._g_rows] = gvals        # (row, col) of the CSC entries
-        try:
-            factor = sla.cho_factor(G, check_finite=False)
-            ok = np.all(np.abs(np.diag(factor[0])) > 1e-10 * np.sqrt(np.abs(np.diag(G)).max()))
-        except sla.LinAlgError:
-            ok = False
+        # LAPACK's potrf directly: what cho_factor(G, check_finite=False) computes, without
+        # its wrapper's checks (a real share of a small factorisation)
+        g_max = np.abs(np.diag(G)).max()
+        c, info = lapack.dpotrf(G, lower=0, clean=0)
+        factor = (c, False)
+        ok = info == 0 and bool(np.all(np.abs(np.diag(c)) > 1e-10 * np.sqrt(g_max)))
         if not ok:
             # nothing of the previous configuration has been touched: still consistent
             H_bad = sp.csr_matrix((data, self.Hs.indices, self.Hs.indptr), shape=self.Hs.shape)
@@ -180,12 +192,12 @@ class DCStateEstimator:
         zc = z - self.z0
         self._uses += 1
         if self.K is None and self._uses >= 2:
-            self.K = sla.cho_solve(self._factor, self.H.T * self.w ** 2,
+            self.K = _cho_solve(self._factor, self.H.T * self.w ** 2,
                                    check_finite=False)
         if self.K is not None:
             state = self.K @ zc
         else:
-            state = sla.cho_solve(self._factor, self._HsT @ (self.w ** 2 * zc),
+            state = _cho_solve(self._factor, self._HsT @ (self.w ** 2 * zc),
                                   check_finite=False)
         r = zc - self.Hs @ state
         theta = np.full(self.meter.net.n_bus, self.va_ref)
@@ -198,14 +210,14 @@ class DCStateEstimator:
         noise-free residual, the non-centrality of ``J`` under the attack (exact: the
         estimator is linear)."""
         c = np.asarray(c, float)
-        state = sla.cho_solve(self._factor, self._HsT @ (self.w ** 2 * c), check_finite=False)
+        state = _cho_solve(self._factor, self._HsT @ (self.w ** 2 * c), check_finite=False)
         r = (c - self.Hs @ state) * self.w
         return float(r @ r)
 
     def omega_diag(self) -> np.ndarray:
         """Diagonal of the residual covariance ``Omega = R - H G^-1 H'``."""
         if self._omega is None:
-            hg = sla.cho_solve(self._factor, self.H.T, check_finite=False)      # n x m
+            hg = _cho_solve(self._factor, self.H.T, check_finite=False)      # n x m
             self._omega = self.meter.variances - np.einsum("ij,ji->i", self.H, hg)
         return self._omega
 

@@ -349,3 +349,54 @@ def test_a_warm_up_shorter_than_a_calibration_buffer_is_refused(steps):
     with pytest.raises(ValueError, match="warmup_steps must be an integer >= 20"):
         EnvConfig(warmup_steps=steps)
     assert EnvConfig(warmup_steps=20).warmup_steps == 20
+
+
+def _rebuilt_physics(monkeypatch) -> None:
+    """The pre-refill code path: every reactance change rebuilds Ybus/Yf/Yt in full
+    (Network.admittance) and the DC offset z0 from MATPOWER's B-matrices."""
+    from gridopt.measurement import DCMeasurementModel
+    from gridopt.network import Admittances
+    monkeypatch.setattr(Admittances, "PARTIAL_FRACTION", -1.0)
+    monkeypatch.setattr(DCMeasurementModel, "offset", DCMeasurementModel.offset_rebuilt)
+
+
+def _mtd_trajectory(env, seed: int, steps: int) -> list:
+    from fedrl.env.policies import make_policy
+    policy = make_policy("max_mtd", seed=seed)
+    obs, _ = env.reset(seed=seed)
+    infos: dict = {}
+    out = []
+    for _ in range(steps):
+        if not env.agents:
+            obs, _ = env.reset()
+            infos = {}
+        obs, rew, _, _, infos = env.step(policy(env, obs, infos))
+        out.append((obs, rew, {a: (i["detector"]["flag"], i["J"], i["cost"],
+                                   i["attack"]["residual_rise"], i["vm_min"])
+                               for a, i in infos.items()}))
+    return out
+
+
+@pytest.mark.parametrize("preset", ["ieee30", "ieee118"])
+def test_refilled_physics_gives_the_rebuilt_trajectory(preset, calibration30, monkeypatch):
+    """A fixed-seed trajectory under maximal MTD with attacks on (the default configuration)
+    is the same with the per-step refills (Ybus entries of the changed branches only, z0 by
+    its linear map) as with the rebuilt matrices: flags identical, numbers to 1e-9 (the
+    refills equal the rebuilds to the last bit for the admittances and to 1e-15 for z0).
+    ieee118's reference angle is 30 degrees, so its z0 is not zero and the map is used."""
+    if preset == "ieee30":
+        calibration = calibration30
+    else:
+        env = make_env(preset, seed=0, warmup_steps=20)
+        env.reset(seed=0)
+        calibration = env.calibration_state()
+    fast = _mtd_trajectory(make_env(preset, seed=0, calibration=calibration), 4, 60)
+    _rebuilt_physics(monkeypatch)
+    ref = _mtd_trajectory(make_env(preset, seed=0, calibration=calibration), 4, 60)
+    assert sum(f for step in fast for f, *_ in step[2].values()) > 0     # alarms happened
+    for (obs_a, rew_a, inf_a), (obs_b, rew_b, inf_b) in zip(fast, ref):
+        for a in obs_a:
+            np.testing.assert_allclose(obs_a[a], obs_b[a], rtol=1e-9, atol=1e-9)
+            assert rew_a[a] == pytest.approx(rew_b[a], rel=1e-9, abs=1e-9)
+            assert inf_a[a][0] == inf_b[a][0]
+            np.testing.assert_allclose(inf_a[a][1:], inf_b[a][1:], rtol=1e-9, atol=1e-9)

@@ -636,3 +636,21 @@ def test_only_solvers_that_can_solve_the_problem_are_offered():
     with pytest.raises(ValueError, match="OSQP' cannot solve this problem; installed solvers "
                                          "that can: .*CLARABEL"):
         SOCPOPF(case, solver="OSQP")
+
+
+def test_the_compiled_build_keeps_memory_linear_in_the_non_zeros():
+    """What a build keeps (CompiledProblem.stored_nbytes: maps, patterns, values, Clarabel's
+    set-up data) per non-zero of the problem (map entries + variables + rows) stays bounded
+    from case30 to case1354pegase (n grows ~40x): nothing of size n^2 or m n is stored.
+    Deterministic: array sizes, not a timed or traced peak."""
+    per_nnz = {}
+    for name in ("case30", "case118", "case300", "case1354pegase"):
+        case = load_case(name) if name in ("case30", "case118") else matpower_case(name)
+        opf = DCOPF(case, solver="CLARABEL")
+        opf.solve(ac_check=False)                 # Clarabel's set-up copy is stored too
+        c = opf.compiled
+        assert c.fallback_reason is None
+        nnz = c._map.nnz + c.n + c.m
+        per_nnz[name] = c.stored_nbytes() / nnz
+    assert max(per_nnz.values()) < 1.5 * min(per_nnz.values()), per_nnz
+    assert max(per_nnz.values()) < 200.0, per_nnz           # bytes per non-zero

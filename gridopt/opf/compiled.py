@@ -364,6 +364,27 @@ class CompiledProblem:
         P = sp.csc_matrix((p, self._P_indices, self._P_indptr), shape=(self.n, self.n))
         return P, q, d, A, b
 
+    def stored_nbytes(self) -> int:
+        """Bytes of every array the compiled problem keeps (maps, patterns, parameter values,
+        the data Clarabel was set up with): what a build leaves behind, grown linearly in the
+        problem's non-zeros (``_map.nnz + n + m``), never in ``n * n`` or ``m * n``. The cvxpy
+        problem and the solver objects are not counted."""
+        def size(obj: object, depth: int = 0) -> int:
+            if isinstance(obj, np.ndarray):
+                return int(obj.nbytes)
+            if sp.issparse(obj):
+                return sum(int(getattr(obj, a).nbytes) for a in ("data", "indices", "indptr",
+                                                                   "row", "col")
+                           if hasattr(obj, a))
+            if depth < 3 and isinstance(obj, (tuple, list)):
+                return sum(size(o, depth + 1) for o in obj)
+            if depth < 3 and isinstance(obj, dict):
+                return sum(size(o, depth + 1) for o in obj.values())
+            return 0
+        skip = {"problem", "variables", "parameters", "_osqp", "_clarabel", "last_outcome",
+                "param_cols", "dims"}
+        return sum(size(v) for k, v in self.__dict__.items() if k not in skip)
+
     # ------------------------------------------------------------------ copies
     def __getstate__(self) -> dict:
         """Pickle and deepcopy without the solver objects (OSQP's and Clarabel's are not
