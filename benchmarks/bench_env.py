@@ -3,6 +3,11 @@ stage, beside what one pandapower.runpp AC check of the same case costs.
 
     python benchmarks/bench_env.py --json bench_env.json [--steps 480] [--repeat 3]
 
+Rates and stages are in process CPU time by default (``--clock wall`` for wall time; the
+machine is shared, and CPU time is what other processes disturb least). ``--policy`` picks
+the actions (random, or a scripted policy such as ``max_mtd``; attacks as in the default
+configuration).
+
 Per preset: ``steps_per_s`` (random actions, after a first episode that fills the caches; the
 best of ``--repeat`` blocks of ``--steps`` steps, as ``timeit`` advises, because on a shared
 machine other processes only ever slow a block down; every block's rate is in
@@ -29,7 +34,13 @@ from _common import machine, median_ms, quiet, to_ppc, write  # noqa: E402
 from fedrl.env import STAGES, make_env  # noqa: E402
 
 
-def bench(preset: str, steps: int, seed: int, repeat: int = 3) -> dict:
+def bench(preset: str, steps: int, seed: int, repeat: int = 3, clock: str = "cpu",
+          policy: str = "random", peer: bool = True) -> dict:
+    """One preset's rates and stage split, on ``clock`` (``cpu``: process time, what the
+    issue's targets are in; ``wall``: perf_counter)."""
+    import fedrl.env.core as core
+    timer = time.process_time if clock == "cpu" else time.perf_counter
+    core._clock = timer
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     env = make_env(preset, seed=seed)
@@ -37,28 +48,35 @@ def bench(preset: str, steps: int, seed: int, repeat: int = 3) -> dict:
     env.reset(seed=seed)
     calib = time.perf_counter() - t0
     rng = np.random.default_rng(seed)
+    from fedrl.env.policies import make_policy
+    scripted = None if policy == "random" else make_policy(policy, seed=seed)
+    state = {"obs": {}, "infos": {}}
 
     def episode_steps(n):
         done = 0
         while done < n:
             if not env.agents:
-                env.reset()
-            env.step({a: rng.uniform(env.action_space(a).low, env.action_space(a).high)
-                      for a in env.agents})
+                state["obs"], state["infos"] = env.reset()[0], {}
+            acts = ({a: rng.uniform(env.action_space(a).low, env.action_space(a).high)
+                     for a in env.agents} if scripted is None
+                    else scripted(env, state["obs"], state["infos"]))
+            state["obs"], _, _, _, state["infos"] = env.step(acts)
             done += 1
 
     episode_steps(env.config.k_steps)                  # fills the reference-cost cache
     blocks = []
     for _ in range(repeat):
         env.timings = dict.fromkeys(STAGES, 0.0)
-        t0 = time.perf_counter()
+        t0 = timer()
         episode_steps(steps)
-        blocks.append((steps / (time.perf_counter() - t0), dict(env.timings)))
+        blocks.append((steps / (timer() - t0), dict(env.timings)))
     rate, timings = max(blocks, key=lambda b: b[0])
     out = {"steps": steps, "steps_per_s": rate,
            "steps_per_s_blocks": [b[0] for b in blocks], "calibration_s": calib,
            "ms_per_step": {k: 1e3 * v / steps for k, v in timings.items()},
-           "n_microgrids": len(env.possible_agents)}
+           "n_microgrids": len(env.possible_agents), "clock": clock, "policy": policy}
+    if not peer:
+        return out
     import pandapower as pp
     from pandapower.converter.pypower import from_ppc
     case = env.mgs[0].net.case
@@ -80,11 +98,17 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="timed blocks (the best is reported)")
     ap.add_argument("--presets", default="ieee30,ieee118")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                    help="time rates and stages by process CPU time (default) or wall time")
+    ap.add_argument("--policy", default="random",
+                    help="random, or a scripted policy of fedrl.env.policies (max_mtd, ...)")
+    ap.add_argument("--no-peer", action="store_true", help="skip the pandapower runpp floor")
     args = ap.parse_args()
     quiet()
     results = {"benchmark": "environment", "machine": machine(), "presets": {}}
     for name in args.presets.split(","):
-        results["presets"][name] = bench(name, args.steps, args.seed, args.repeat)
+        results["presets"][name] = bench(name, args.steps, args.seed, args.repeat,
+                                         args.clock, args.policy, peer=not args.no_peer)
     write(args.json, results)
 
 

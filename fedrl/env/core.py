@@ -97,6 +97,8 @@ from gridopt.mtd import InjectionResponse, reading_sigma
 from gridopt.opf.accheck import ac_check
 
 STAGES = ("opf", "ac_check", "estimation", "detector", "other")
+# the clock of env.timings (benchmarks set time.process_time to split CPU time by stage)
+_clock = time.perf_counter
 _IDLE = BurstState(False, None, -1, 0)
 
 
@@ -475,7 +477,7 @@ class MicrogridClusterEnv(ParallelEnv):
         (the calibration warm-up, which steps the whole cluster)."""
         if self._scheduled and not coupled:
             return self._physics_scheduled(actions, k, attacks=attacks)
-        t_other = time.perf_counter()
+        t_other = _clock()
         parts = []
         islanded = []
         for m in self.mgs:
@@ -492,7 +494,7 @@ class MicrogridClusterEnv(ParallelEnv):
                               islanded)
         exports = net_exports(settled, len(self.mgs))
         results = []
-        self.timings["other"] += time.perf_counter() - t_other
+        self.timings["other"] += _clock() - t_other
         for m, (dx, bes_mw, _), iso, export in zip(self.mgs, parts, islanded, exports):
             burst = m.next_burst if attacks else _IDLE
             results.append(self._mg_physics(m, dx, bes_mw, iso, float(export), k, rng, burst,
@@ -508,7 +510,7 @@ class MicrogridClusterEnv(ParallelEnv):
         n = len(self.cluster.microgrids)
         results = []
         for m in self.mgs:
-            t_other = time.perf_counter()
+            t_other = _clock()
             a = actions[m.mg.name]
             sd, sb, st, ia = m.slices
             iso = m.islanding.step(float(a[ia]))
@@ -521,7 +523,7 @@ class MicrogridClusterEnv(ParallelEnv):
             islanded[m.index] = iso
             settled = settle_ties(requests, ties, cap, islanded)
             flows = [settled[(m.index, j)] for j in m.neighbours]
-            self.timings["other"] += time.perf_counter() - t_other
+            self.timings["other"] += _clock() - t_other
             burst = m.next_burst if attacks else _IDLE
             results.append(self._mg_physics(m, a[sd], a[sb], iso, float(sum(flows)), k,
                                             m.noise_rng, burst,
@@ -531,7 +533,7 @@ class MicrogridClusterEnv(ParallelEnv):
     def _mg_physics(self, m: _MG, dx: np.ndarray, bes_mw: np.ndarray, iso: bool,
                     export: float, k: int, rng: np.random.Generator, burst: BurstState, *,
                     gross: float) -> dict:
-        t0 = time.perf_counter()
+        t0 = _clock()
         op = m.operator
         base = m.net.base_mva
         # the schedule the operator received: falsified over the tie channel during a burst
@@ -553,7 +555,7 @@ class MicrogridClusterEnv(ParallelEnv):
             x = res.reactance                   # x0 if the retry without MTD had to be used
             if opf_failed:
                 dx = np.zeros_like(dx)
-        t1 = time.perf_counter()
+        t1 = _clock()
         self.timings["opf"] += t1 - t0
         # the physics: true loads (islanded: proportional shedding, shared mismatch)
         pd_t, qd_t = m.mg.loads(k)
@@ -571,7 +573,7 @@ class MicrogridClusterEnv(ParallelEnv):
                 m.v_warm = ac.v if not fallback else None
             except (GridoptError, ValueError, np.linalg.LinAlgError):
                 ac = None
-        t2 = time.perf_counter()
+        t2 = _clock()
         self.timings["ac_check"] += t2 - t1
         if res is not None and ac is not None and not fallback:
             v = ac.v
@@ -600,7 +602,7 @@ class MicrogridClusterEnv(ParallelEnv):
             if burst.kind == "sparse":
                 c = c + m.sparse.vector(z_true, m.meter.sigma, m.attack_rng)
         m.estimator.set_reactance(x)
-        self.timings["estimation"] += time.perf_counter() - t2
+        self.timings["estimation"] += _clock() - t2
         if res is not None:
             m.soc = np.clip(res.bes.soc_next_mwh, 0.0, m.e_mwh) if len(m.mg.bes) else m.soc
         return {"res": res, "ac": ac, "fallback": fallback, "opf_failed": opf_failed,
@@ -622,7 +624,7 @@ class MicrogridClusterEnv(ParallelEnv):
         attack's effect on the estimate is ``H K c`` — as the MTD literature assumes and as an
         AC estimator with a perfect network model would give to first order.
         """
-        t0 = time.perf_counter()
+        t0 = _clock()
         est_ = m.estimator
         th = np.angle(r["v"])
         th = th - th[m.meter.model.ref] + m.va_ref
@@ -633,7 +635,7 @@ class MicrogridClusterEnv(ParallelEnv):
         bes = r["res"].bes.p_mw if r["res"] is not None and len(m.mg.bes) else None
         loads = m.operator.estimated_loads(p_hat, r["pg_checked"], bes, r["islanded"])
         r["offset"] = offset
-        self.timings["estimation"] += time.perf_counter() - t0
+        self.timings["estimation"] += _clock() - t0
         return est, loads
 
     def _kalman(self, m: _MG, r: dict, est) -> float:
@@ -655,10 +657,10 @@ class MicrogridClusterEnv(ParallelEnv):
         for i, (m, r) in enumerate(zip(self.mgs, results)):
             est, loads = self._estimate(m, r)
             nis = self._kalman(m, r, est) if m.kalman is not None else None
-            t1 = time.perf_counter()
+            t1 = _clock()
             verdict = m.detector.step(r["z"], J=est.J, nis=nis)
             m.eta = verdict.score
-            t2 = time.perf_counter()
+            t2 = _clock()
             self.timings["detector"] += t2 - t1
             bill = self._bill(m, r, k)
             m.last_imbalance = bill.imbalance_mw
@@ -675,7 +677,7 @@ class MicrogridClusterEnv(ParallelEnv):
             infos[name] = info
             obs[name] = self._observe(i, m, r, k + 1)
             snaps.append(self._snapshot(r, info, k))
-            self.timings["other"] += time.perf_counter() - t2
+            self.timings["other"] += _clock() - t2
         self.tracker.record(snaps)
         self._k += 1
         self.steps_run += 1

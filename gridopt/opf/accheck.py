@@ -62,7 +62,7 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
         pd[opf.boundary_index] += export / base
     if len(opf.bes):
         np.add.at(pd, opf.bes_bus, -result.bes.p_mw / base)
-    _, _, vg = net.gen_setpoints()
+    _, qg0, vg = net.gen_setpoints()          # once: the solve would read them again
     if result.vm is not None:
         vg = result.vm[net.gen_bus]
     gen_on = np.ones(net.n_gen, bool)
@@ -75,7 +75,7 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
         raise NetworkError("the AC check of an islanded dispatch needs a local generator as "
                            "its slack, but every in-service generator is an upstream one (gen "
                            f"rows {rows}); the DC dispatch is available with ac_check=False")
-    qg = result.qg[net.gen_rows] / base if result.qg is not None else None
+    qg = result.qg[net.gen_rows] / base if result.qg is not None else qg0
     out = pf.solve(pg=pg, qg=qg, vg=vg, pd=pd, qd=qd, x=result.reactance, gen_on=gen_on,
                    ref_gen=ref_gen, tol=tol, max_iter=max_iter, v0=v0)
     loading = out.loading_pct(net.case)
