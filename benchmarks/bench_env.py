@@ -8,7 +8,7 @@ Per preset, after a first episode that fills the caches (``calibration_s`` is th
 warm-up inside ``reset``), ``--repeat`` timed blocks of ``--steps`` steps with random actions:
 ``steps_per_s`` is the mean over every timed step (all steps / all their wall time),
 ``steps_per_s_cpu`` the same on this process's CPU time, ``block_steps_per_s`` the median and
-quartiles over the blocks (never the best block), and ``ms_per_step`` the mean time per step of
+quartiles over the blocks (never the best block), and ``ms_per_step`` the mean CPU time per step of
 each stage (``opf``, ``ac_check``, ``estimation``, ``detector``, ``other``) over all blocks.
 
 No peer: no other library provides this environment, and an earlier "pandapower env" figure
@@ -31,8 +31,12 @@ from fedrl.env import STAGES, make_env
 
 
 class Runner:
-    def __init__(self, preset: str, steps: int, seed: int) -> None:
+    def __init__(self, preset: str, steps: int, seed: int, policy: str = "random") -> None:
+        from fedrl.env.policies import make_policy
         self.env = make_env(preset, seed=seed)
+        self.policy = None if policy == "random" else make_policy(policy, seed=seed)
+        self.obs: dict = {}
+        self.infos: dict = {}
         t0 = time.perf_counter()
         self.env.reset(seed=seed)
         self.calibration_s = time.perf_counter() - t0
@@ -45,9 +49,11 @@ class Runner:
         env = self.env
         for _ in range(n):
             if not env.agents:
-                env.reset()
-            env.step({a: self.rng.uniform(env.action_space(a).low, env.action_space(a).high)
-                      for a in env.agents})
+                self.obs, self.infos = env.reset()[0], {}
+            acts = ({a: self.rng.uniform(env.action_space(a).low, env.action_space(a).high)
+                     for a in env.agents} if self.policy is None
+                    else self.policy(env, self.obs, self.infos))
+            self.obs, _, _, _, self.infos = env.step(acts)
 
     def block(self, _x) -> None:
         self.env.timings = dict.fromkeys(STAGES, 0.0)
@@ -77,13 +83,17 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5, help="timed blocks per preset")
     ap.add_argument("--presets", default="ieee30,ieee118")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--policy", default="random",
+                    help="the actions: random, or a scripted policy (max_mtd, eta_rule, ...)")
     ap.add_argument("--no-pin-core", action="store_true",
                     help="do not pin the process to one CPU core")
     args = ap.parse_args()
     quiet()
     if hasattr(os, "sched_setaffinity") and not args.no_pin_core:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    runners = {p: Runner(p, args.steps, args.seed) for p in args.presets.split(",")}
+    import fedrl.env.core as core
+    core._clock = time.process_time          # stage split in CPU time, as the rates' targets
+    runners = {p: Runner(p, args.steps, args.seed, args.policy) for p in args.presets.split(",")}
     names = list(runners)
     warmup = 1
     wall: dict[str, list[float]] = {n: [] for n in names}
@@ -102,7 +112,8 @@ def main() -> None:
     res = interleave([timed(n) for n in names], lambda r: r, reps=args.repeat, warmup=warmup,
                      ours=names[0])
     results = {"benchmark": "environment", "machine": machine(),
-               "pinned_core": not args.no_pin_core, "order": res["order"], "presets": {}}
+               "pinned_core": not args.no_pin_core, "policy": args.policy,
+               "stage_clock": "process_time", "order": res["order"], "presets": {}}
     for n in names:
         results["presets"][n] = summarise(runners[n], {"wall_s": wall[n], "cpu_s": cpu[n]},
                                           warmup)
