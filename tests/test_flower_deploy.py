@@ -1,148 +1,89 @@
-"""A real deployment on localhost: a SuperLink and four SuperNodes as subprocesses (free ports,
-``--insecure``), the App bundle of ``deploy/flower`` submitted with ``flwr run``, two rounds.
-Skipped where the ``flower`` extra is absent."""
+"""Real deployments on localhost (:class:`fedrl.flower.localhost.LocalDeployment`): a
+SuperLink and four SuperNodes as subprocesses on free ports, the App bundle of
+``deploy/flower`` submitted with ``flwr run``: plain, over TLS with authenticated SuperNodes,
+with a SuperNode killed or one past the round's timeout, and with the server's machine
+killed and the run resumed. Skipped where the ``flower`` extra is absent."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import shutil
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("flwr")
 
+from fedrl.flower.localhost import LocalDeployment  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
+MGS = ("mg_1", "mg_2", "mg_3", "mg_4")
+TRAIN = "episodes = 1\nenvs = 1\n[env]\nk_steps = 8\n"      # tiny rounds
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _deploy(tmp_path: Path, calibration: dict, *, settings: str = "", rounds: int = 2,
+            kill: str | None = None, tls: bool = False, drills: dict | None = None,
+            intruder: bool = False, restart_server: bool = False) -> tuple[Path, dict]:
+    """Train ``rounds`` rounds on a localhost deployment and return the run folder once the
+    ServerApp has ended, with what was seen on the way (``before_kill``: the run folder's
+    metrics and first checkpoint when the server was killed; ``dep``: the deployment, its
+    processes ended, its logs and exit codes readable).
 
-
-def _wait_port(port: int, proc: subprocess.Popen, timeout: float = 60.0) -> None:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        if proc.poll() is not None:
-            raise RuntimeError(f"{proc.args[0]} exited with {proc.returncode}")
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.2)
-    raise TimeoutError(f"nothing listens on {port}")
-
-
-def _spawned(ports: list[int]) -> list[int]:
-    """The Flower processes the SuperLink and SuperNodes spawned for this test (a ServerApp,
-    ClientApps, SuperExecs in their own sessions): those whose command line names one of the
-    test's own free ports."""
-    marks = [f"127.0.0.1:{p}".encode() for p in ports]
-    found = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit() or int(proc.name) == os.getpid():
-            continue
-        try:
-            cmd = (proc / "cmdline").read_bytes()
-        except OSError:
-            continue
-        if (b"flwr" in cmd or b"flower" in cmd) and any(m in cmd for m in marks):
-            found.append(int(proc.name))
-    return found
-
-
-def _deploy(tmp_path: Path, calibration: dict, *, settings: str = "",
-            kill: str | None = None) -> Path:
-    """A SuperLink and four SuperNodes on free ports, two rounds submitted with ``flwr run``;
-    ``kill`` names an MG whose SuperNode (and what it spawned) is killed as soon as round 0
-    is recorded. Returns the run folder once the ServerApp has ended."""
+    ``kill`` names an MG whose SuperNode (and what it spawned) is killed as soon as round 0 is
+    recorded; ``tls`` runs over TLS with every MG's key registered, and ``intruder`` adds a
+    fifth SuperNode claiming to be mg_2 with a key nobody registered; ``drills`` maps an MG
+    to node-configuration drills (the bundle then runs ``fedrl.flower.faults:drill_client``);
+    ``restart_server`` kills the SuperLink with its ServerApp as soon as round 1's
+    checkpoint is written, starts it again on the same port and database and submits the
+    run again with ``resume=true``."""
     cal = tmp_path / "calibration.json"
     cal.write_text(json.dumps(calibration))
     train_cfg = tmp_path / "train.toml"
-    train_cfg.write_text("rounds = 2\nepisodes = 1\nenvs = 1\n[env]\nk_steps = 8\n")
+    train_cfg.write_text(f"rounds = {rounds}\n{TRAIN}")
     out = tmp_path / "run"
-    home = tmp_path / "flwr-home"
-    home.mkdir()
-    link = _free_port()
-    (home / "config.toml").write_text(
-        f'[superlink]\ndefault = "local-test"\n\n[superlink.local-test]\n'
-        f'address = "127.0.0.1:{link}"\ninsecure = true\n')
-    env = {**os.environ, "FLWR_TELEMETRY_ENABLED": "0", "FLWR_HOME": str(home),
-           "OMP_NUM_THREADS": "1"}
-    logs = tmp_path / "logs"
-    logs.mkdir()
-    procs: dict[str, subprocess.Popen] = {}
-    ports = {"superlink": link}
-
-    def start(name: str, args: list[str]) -> subprocess.Popen:
-        log = open(logs / f"{name}.log", "w")      # noqa: SIM115 (closed with the process)
-        p = subprocess.Popen([str(BIN / args[0]), *args[1:]], env=env, cwd=tmp_path,
-                             stdout=log, stderr=subprocess.STDOUT)
-        procs[name] = p
-        return p
-
-    def ended() -> bool:
-        return "Finished task" in (logs / "superlink.log").read_text()
-
-    try:
-        superlink = start("superlink", ["flower-superlink", "--insecure", "--host",
-                                        "127.0.0.1", "--port", str(link),
-                                        "--database", str(tmp_path / "state.db"),
-                                        "--disable-runtime-dependency-installation"])
-        _wait_port(link, superlink)
-        for i in range(4):
-            mg = f"mg_{i + 1}"
-            state = tmp_path / "nodes" / mg
-            ports[mg] = _free_port()
-            start(mg, ["flower-supernode", "--insecure", "--superlink", f"127.0.0.1:{link}",
-                       "--host", "127.0.0.1", "--port", str(ports[mg]),
-                       "--node-config", f"mg='{mg}' state-dir='{state}' calibration='{cal}'"])
-        app = tmp_path / "app"
-        shutil.copytree(ROOT / "deploy" / "flower", app)
-        submit = subprocess.run(
-            [str(BIN / "flwr"), "run", str(app), "local-test", "--run-config",
-             f"out='{out}' train-config='{train_cfg}' client-records='{tmp_path / 'nodes'}'"
-             f" {settings}"],
-            env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
-        assert submit.returncode == 0, submit.stdout + submit.stderr
+    config = (f"out='{out}' train-config='{train_cfg}' client-records='{tmp_path / 'nodes'}'"
+              f" {settings}")
+    seen: dict = {}
+    with LocalDeployment(tmp_path / "deploy", ROOT / "deploy" / "flower", tls=tls,
+                         clientapp="fedrl.flower.faults:drill_client" if drills else None
+                         ) as dep:
+        seen["dep"] = dep
+        dep.start_superlink()
+        for mg in MGS:
+            dep.start_supernode(mg, {"mg": mg, "state-dir": str(tmp_path / "nodes" / mg),
+                                     "calibration": str(cal), **(drills or {}).get(mg, {})})
+        if intruder:
+            dep.start_supernode("intruder", {"mg": "mg_2", "calibration": str(cal),
+                                             "state-dir": str(tmp_path / "intruder")},
+                                key=dep.node_key("intruder", register=False))
+        dep.submit(config)
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 600 and not ended():
+        while time.monotonic() - t0 < 900 and not dep.finished():
             rows = out / "metrics.jsonl"
-            if kill is not None and kill in procs and rows.exists() and rows.read_text():
-                victim = procs.pop(kill)            # the machine of this MG dies
-                victim.kill()
-                victim.wait()
-                for pid in _spawned([ports[kill]]):
-                    with contextlib.suppress(ProcessLookupError):
-                        os.kill(pid, 9)
-            if superlink.poll() is not None:
-                pytest.fail("the SuperLink exited")
+            if kill is not None and kill in dep.procs and rows.exists() and rows.read_text():
+                dep.kill(kill)                      # the machine of this MG dies
+            first = out / "checkpoints" / "round_0001.pt"
+            if restart_server and "before_kill" not in seen and first.exists():
+                dep.kill_superlink()                # the server's machine dies
+                seen["before_kill"] = {"metrics": rows.read_text(),
+                                       "round_0001": first.read_bytes()}
+                dep.start_superlink()
+                dep.submit(config + " resume=true")
+            if dep.procs["superlink"].poll() is not None:
+                pytest.fail(f"the SuperLink exited\n{dep.tail()}")
             time.sleep(0.2)
         rows = out / "metrics.jsonl"
-        if not (rows.exists() and len(rows.read_text().splitlines()) >= 2):
-            text = "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}"
-                             for p in sorted(logs.glob("*.log")))
-            pytest.fail(f"two rounds did not finish\n{text}")
-    finally:
-        for p in procs.values():              # only the processes this test started
-            p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-        for pid in _spawned(list(ports.values())):    # what Flower spawned and left behind
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, 9)
-    return out
+        if not (rows.exists() and len(rows.read_text().splitlines()) >= rounds):
+            pytest.fail(f"{rounds} rounds did not finish\n{dep.tail()}")
+        if tls:
+            listed = dep.flwr(["supernode", "list", "local", "--format", "json"])
+            seen["listed"] = listed.stdout
+    return out, seen
+
+
+def _rows(out: Path) -> list[dict]:
+    return [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
 
 
 def _own_folder(tmp_path: Path, mg: str) -> Path:
@@ -150,19 +91,24 @@ def _own_folder(tmp_path: Path, mg: str) -> Path:
     return run_dir
 
 
+def _checkpoint(out: Path, r: int) -> dict:
+    import torch
+    return torch.load(out / "checkpoints" / f"round_{r:04d}.pt", weights_only=False)
+
+
 def test_a_localhost_deployment_of_four_supernodes_trains_two_rounds(tmp_path, calibration30):
-    out = _deploy(tmp_path, calibration30)
-    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    out, _ = _deploy(tmp_path, calibration30)
+    rows = _rows(out)
     assert [r["round"] for r in rows] == [0, 1]
     for r in rows:
         agg = r["aggregation"]
-        assert agg["clients"] == ["mg_1", "mg_2", "mg_3", "mg_4"]
+        assert agg["clients"] == list(MGS)
         assert agg["n_rejected"] == agg["n_absent"] == 0 and "error" not in agg
-        assert set(r["clients"]) == {"mg_1", "mg_2", "mg_3", "mg_4"}
+        assert set(r["clients"]) == set(MGS)
     assert sorted(p.name for p in (out / "checkpoints").glob("round_*.pt")) == \
         ["round_0001.pt", "round_0002.pt"]
     assert json.loads((out / "config.json").read_text())["train"]["ties"] == "scheduled"
-    for mg in ("mg_1", "mg_2", "mg_3", "mg_4"):   # each MG's state and model on its own disk
+    for mg in MGS:                                  # each MG's state and model on its own disk
         run_dir = _own_folder(tmp_path, mg)
         assert (run_dir / "final.pt").exists()
         assert sorted(p.name for p in (run_dir / "states").iterdir()) == ["0001.pt", "0002.pt"]
@@ -170,11 +116,36 @@ def test_a_localhost_deployment_of_four_supernodes_trains_two_rounds(tmp_path, c
             ["0000.json", "0001.json"]
 
 
+def test_tls_with_authenticated_supernodes_refuses_an_unregistered_key(tmp_path,
+                                                                     calibration30):
+    out, seen = _deploy(tmp_path, calibration30, rounds=1, tls=True, intruder=True)
+    dep = seen["dep"]
+    assert "Uvicorn running on https://127.0.0.1" in dep.log("superlink")     # TLS
+    # the four registered keys are the run's four MGs: the server met exactly those nodes
+    assert sorted(dep.node_ids) == list(MGS)
+    nodes = _checkpoint(out, 1)["nodes"]
+    assert {int(k): v for k, v in nodes.items()} == {dep.node_ids[mg]: mg for mg in MGS}
+    (row,) = _rows(out)
+    assert row["aggregation"]["clients"] == list(MGS) and row["aggregation"]["n_absent"] == 0
+    # the SuperNode with an unregistered key was refused at activation: no node id, it
+    # exited, and it never trained
+    assert "Failed to activate SuperNode" in dep.log("intruder")
+    assert "SuperNode ID" not in dep.log("intruder")
+    assert dep.exited.get("intruder", 0) != 0
+    assert "No SuperNode found with the given public key" in dep.log("superlink")
+    assert not (tmp_path / "intruder").exists()
+    listed = json.loads(seen["listed"][seen["listed"].index("{"):])
+    assert sorted(int(n["node_id"]) for n in listed["nodes"]) == sorted(dep.node_ids.values())
+    for mg in MGS:
+        assert "SuperNode ID" in dep.log(mg)
+        assert (_own_folder(tmp_path, mg) / "final.pt").exists()
+
+
 def test_a_supernode_killed_mid_run_is_absent_and_the_round_completes(tmp_path,
                                                                      calibration30):
-    out = _deploy(tmp_path, calibration30, settings="min-clients=3 round-timeout=45.0",
-                  kill="mg_4")
-    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    out, _ = _deploy(tmp_path, calibration30, settings="min-clients=3 round-timeout=45.0",
+                     kill="mg_4")
+    rows = _rows(out)
     assert [r["round"] for r in rows] == [0, 1]
     assert rows[0]["aggregation"]["n_absent"] == 0
     second = rows[1]["aggregation"]
@@ -185,3 +156,71 @@ def test_a_supernode_killed_mid_run_is_absent_and_the_round_completes(tmp_path,
     for mg in ("mg_1", "mg_2", "mg_3"):
         assert (_own_folder(tmp_path, mg) / "final.pt").exists()
     assert not (_own_folder(tmp_path, "mg_4") / "rounds" / "0001.json").exists()
+
+
+def test_a_supernode_past_the_round_timeout_is_absent_and_the_round_completes(
+        tmp_path, calibration30):
+    # mg_3 answers 110 s after its round started, 10 s past the round's timeout whatever the
+    # machine's load (then it takes the final encoder)
+    out, _ = _deploy(tmp_path, calibration30, rounds=1,
+                     settings="min-clients=3 round-timeout=100.0",
+                     drills={"mg_3": {"drill": "slow", "drill-delay": "110"}})
+    (row,) = _rows(out)
+    agg = row["aggregation"]
+    assert agg["clients"] == ["mg_1", "mg_2", "mg_4"] and "error" not in agg
+    assert agg["absent"] == {"mg_3": "no reply within 100 s"} and agg["n_absent"] == 1
+    assert agg["n_rejected"] == 0 and len(agg["weights"]) == 3
+    assert set(row["clients"]) == {"mg_1", "mg_2", "mg_4"}
+    # the encoder moved by the three uploads that arrived
+    assert not np.array_equal(_checkpoint(out, 1)["global"],
+                              _checkpoint_phi0(tmp_path, calibration30))
+    for mg in ("mg_1", "mg_2", "mg_4"):
+        assert (_own_folder(tmp_path, mg) / "rounds" / "0000.json").exists()
+
+
+def _checkpoint_phi0(tmp_path: Path, calibration: dict) -> np.ndarray:
+    """``Phi^0`` of the deployments' configuration."""
+    from fedrl.train.config import TrainConfig
+    from fedrl.train.loop import Trainer, initial_encoder
+    cfg = TrainConfig.load(str(tmp_path / "train.toml"))
+    cfg.ties = "scheduled"
+    tr = Trainer(cfg, None, calibration=calibration)
+    phi0 = initial_encoder(cfg, tr.obs_dim)
+    tr.close()
+    return phi0
+
+
+def test_the_server_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path, calibration30):
+    from fedrl.train.config import TrainConfig
+    from fedrl.train.loop import Trainer
+
+    out, seen = _deploy(tmp_path, calibration30, rounds=2, restart_server=True)
+    before = seen["before_kill"]
+    assert [json.loads(x)["round"] for x in before["metrics"].splitlines()][:1] == [0]
+    # every round exactly once, the rows from before the kill kept as they were
+    rows = _rows(out)
+    assert [r["round"] for r in rows] == [0, 1]
+    assert (out / "metrics.jsonl").read_text().startswith(before["metrics"].splitlines()[0])
+    assert all(r["aggregation"]["clients"] == list(MGS) for r in rows)
+    # the resumed ServerApp started from round 1's checkpoint: it left that file as it was,
+    # wrote the later ones and says so in config.json
+    assert (out / "checkpoints" / "round_0001.pt").read_bytes() == before["round_0001"]
+    assert sorted(p.name for p in (out / "checkpoints").glob("round_*.pt")) == \
+        ["round_0001.pt", "round_0002.pt"]
+    config = json.loads((out / "config.json").read_text())
+    assert [r["rounds_done"] for r in config["resumes"]] == [1]
+    run_uid = _checkpoint(out, 1)["run_uid"]
+    assert _checkpoint(out, 2)["run_uid"] == run_uid and _checkpoint(out, 2)["rounds_done"] == 2
+    for mg in MGS:                          # the MGs went on with the same run
+        run_dir = _own_folder(tmp_path, mg)
+        assert run_dir.name == run_uid and (run_dir / "final.pt").exists()
+        assert sorted(p.name for p in (run_dir / "rounds").iterdir()) == \
+            ["0000.json", "0001.json"]
+    # the same encoder as two uninterrupted rounds of the in-process engine
+    cfg = TrainConfig.load(str(tmp_path / "train.toml"))
+    cfg.ties = "scheduled"
+    ref = Trainer(cfg, None, calibration=calibration30)
+    for r in range(2):
+        ref.run_round(r)
+    assert np.abs(_checkpoint(out, 2)["global"] - ref.global_vec).max() <= 1e-6
+    ref.close()
