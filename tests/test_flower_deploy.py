@@ -135,7 +135,9 @@ def test_tls_with_authenticated_supernodes_refuses_an_unregistered_key(tmp_path,
     assert "No SuperNode found with the given public key" in dep.log("superlink")
     assert not (tmp_path / "intruder").exists()
     listed = json.loads(seen["listed"][seen["listed"].index("{"):])
-    assert sorted(int(n["node_id"]) for n in listed["nodes"]) == sorted(dep.node_ids.values())
+    # the SuperLink knows the four registered nodes only, all online
+    assert sorted(int(n["node-id"]) for n in listed["nodes"]) == sorted(dep.node_ids.values())
+    assert {n["status"] for n in listed["nodes"]} == {"online"}
     for mg in MGS:
         assert "SuperNode ID" in dep.log(mg)
         assert (_own_folder(tmp_path, mg) / "final.pt").exists()
