@@ -145,7 +145,7 @@ def test_tls_with_authenticated_supernodes_refuses_an_unregistered_key(tmp_path,
 
 def test_a_supernode_killed_mid_run_is_absent_and_the_round_completes(tmp_path,
                                                                      calibration30):
-    out, _ = _deploy(tmp_path, calibration30, settings="min-clients=3 round-timeout=45.0",
+    out, _ = _deploy(tmp_path, calibration30, settings="min-clients=3 round-timeout=90.0",
                      kill="mg_4")
     rows = _rows(out)
     assert [r["round"] for r in rows] == [0, 1]

@@ -9,7 +9,11 @@ microgrid against the tie schedule the server publishes for the round (scheduled
 every aggregation rule, the simulated Byzantine clients, the DP accountant) and writes the run
 folder and its per-round checkpoints. :mod:`fedrl.flower.simulation` runs both through
 ``flwr.simulation.run_simulation`` (``brfed train --engine flower``); :mod:`fedrl.flower.app`
-is the module a Flower App bundle names for ``flwr run`` on a real deployment.
+is the module a Flower App bundle names for ``flwr run`` on a real deployment;
+:mod:`fedrl.flower.localhost` runs such a deployment on one machine (a SuperLink and one
+SuperNode per MG as subprocesses), :mod:`fedrl.flower.credentials` writes the TLS
+certificates and SuperNode keys of a deployment with authenticated SuperNodes, and
+:mod:`fedrl.flower.faults` holds the fault drills.
 
 The wire protocol (what each message holds) is in :mod:`fedrl.flower.protocol`. Only this
 package imports ``flwr`` (an import-linter contract); it needs the ``flower`` extra
