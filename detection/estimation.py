@@ -110,13 +110,27 @@ def _cho_solve(factor: tuple[np.ndarray, bool], b: np.ndarray,
 
 
 class DCStateEstimator:
-    """Linear WLS on the DC model; refactorises only when the reactances change."""
+    """Linear WLS on the DC model; refactorises only when the reactances change.
+
+    The gain matrix ``G = H'WH`` is factorised on its fixed sparsity pattern
+    (:class:`gridopt.fastlu.FixedPatternLU`, symbolic work done once: an LU without pivoting,
+    which for a symmetric positive definite ``G`` is its ``LDL'``), a few microseconds where the
+    dense Cholesky of case118's 117 x 117 gain took ~100 us with its scatter; a pivot that
+    is not clearly positive (an unobservable or numerically singular configuration) takes the
+    dense Cholesky path, which raises :class:`UnobservableError` as before. The dense factor is
+    also built, on demand, for the estimator matrix ``K`` and the residual covariance.
+    ``sparse_gain = False`` (class or instance attribute) uses the dense Cholesky throughout
+    (the reference path).
+    """
+
+    sparse_gain = True
 
     def __init__(self, meter: Meter, x: np.ndarray | None = None) -> None:
         if meter.kind != "dc":
             raise ValueError("DCStateEstimator needs a DC meter")
         self.meter = meter
         self.w = 1.0 / meter.sigma
+        self.w2 = self.w ** 2
         self.dof = meter.m - meter.n
         self._x_key: bytes | None = None
         self.factorizations = 0
@@ -126,9 +140,9 @@ class DCStateEstimator:
     def set_reactance(self, x: np.ndarray | None) -> None:
         """Use reactances ``x`` (the defender's current D-FACTS configuration).
 
-        Factorises the gain matrix (dense Cholesky of ``H'WH``, formed sparse); the estimator
-        matrix ``K = G^-1 H'W`` is built on the second estimate with the same ``H`` and then
-        reused, so a configuration used once costs one factorisation and one solve.
+        Factorises the gain matrix ``H'WH`` (formed sparse; see the class docstring); the
+        estimator matrix ``K = G^-1 H'W`` is built on the second estimate with the same ``H``
+        and then reused, so a configuration used once costs one factorisation and one solve.
         """
         key = b"" if x is None else np.asarray(x, float).tobytes()
         if key == self._x_key:
@@ -143,31 +157,69 @@ class DCStateEstimator:
             self._gain = _GainPattern(Hs, self.meter.n)
             g = self._gain
             self._g_rows = np.repeat(np.arange(g.n), np.diff(g.indptr))  # CSC: col-major
+            self._g_diag = np.flatnonzero(g.indices == self._g_rows)
+            self._lu = FixedPatternLU(g.indptr, g.indices, g.n) if FAST_LU else None
+            self._lu_diag = self._lu.u_indptr[1:] - 1 if self._lu is not None else None
+            self._gvals: np.ndarray | None = None
             shifts = np.any(self.meter.net.shift_rad != 0)
             self._z0_zero = (not shifts) and self.va_ref == 0.0
-        gvals = self._gain.values(data, self.w ** 2)
-        G = np.zeros((self.meter.n, self.meter.n))
-        G[self._gain.indices, self._g_rows] = gvals        # (row, col) of the CSC entries
-        # LAPACK's potrf directly: what cho_factor(G, check_finite=False) computes, without
-        # its wrapper's checks (a real share of a small factorisation)
-        g_max = np.abs(np.diag(G)).max()
-        c, info = lapack.dpotrf(G, lower=0, clean=0)
-        factor = (c, False)
-        ok = info == 0 and bool(np.all(np.abs(np.diag(c)) > 1e-10 * np.sqrt(g_max)))
-        if not ok:
-            # nothing of the previous configuration has been touched: still consistent
-            H_bad = sp.csr_matrix((data, self.Hs.indices, self.Hs.indptr), shape=self.Hs.shape)
-            raise _unobservable(self.meter, H_bad.toarray() * self.w[:, None], model.nonref)
+        gvals = self._gain.values(data, self.w2)
+        g_max = np.abs(gvals[self._g_diag]).max()
+        factor = None
+        sparse = False
+        lu = self._lu
+        if self.sparse_gain and lu is not None:
+            if lu.factor(gvals):
+                sparse = bool(np.all(lu.u_data[self._lu_diag] > 1e-20 * g_max))
+            if not sparse and self._gvals is not None:
+                lu.factor(self._gvals)        # the current configuration's factor again
+        if not sparse:
+            factor = self._dense_factor(gvals, g_max)
+            if factor is None:
+                # nothing of the previous configuration has been touched: still consistent
+                H_bad = sp.csr_matrix((data, self.Hs.indices, self.Hs.indptr),
+                                      shape=self.Hs.shape)
+                raise _unobservable(self.meter, H_bad.toarray() * self.w[:, None],
+                                    model.nonref)
         self.meter.set_reactance(x)
         self.Hs.data[:] = data                   # refilled in place (the CSC view follows)
         self._H_dense: np.ndarray | None = None
         self.K: np.ndarray | None = None
         self._uses = 0
         self._factor = factor
+        self._sparse = sparse
+        self._gvals = gvals
         self.z0 = np.zeros(self.meter.m) if self._z0_zero else model.offset(x, self.va_ref)
         self._omega: np.ndarray | None = None
         self._x_key = key
         self.factorizations += 1
+
+    def _dense_factor(self, gvals: np.ndarray, g_max: float) -> tuple[np.ndarray, bool] | None:
+        """The dense Cholesky of the gain with values ``gvals``, None if it is not positive
+        definite by a clear margin (diagonal of the factor above ``1e-10 sqrt(max G_ii)``)."""
+        n = self.meter.n
+        G = np.zeros((n, n))
+        G[self._gain.indices, self._g_rows] = gvals        # (row, col) of the CSC entries
+        # LAPACK's potrf directly: what cho_factor(G, check_finite=False) computes, without
+        # its wrapper's checks (a real share of a small factorisation)
+        c, info = lapack.dpotrf(G, lower=0, clean=0)
+        ok = info == 0 and bool(np.all(np.abs(np.diag(c)) > 1e-10 * np.sqrt(g_max)))
+        return (c, False) if ok else None
+
+    def _dense(self) -> tuple[np.ndarray, bool]:
+        """The dense Cholesky factor of the current gain (built on first need)."""
+        if self._factor is None:
+            self._factor = self._dense_factor(self._gvals, np.abs(
+                self._gvals[self._g_diag]).max())
+            if self._factor is None:             # pragma: no cover - the LU accepted it
+                raise UnobservableError("the gain matrix is numerically singular", buses=[])
+        return self._factor
+
+    def _gain_solve(self, b: np.ndarray) -> np.ndarray:
+        """``G^-1 b`` for one right-hand side: the sparse factor, else the dense one."""
+        if self._sparse:
+            return self._lu.solve(b)
+        return _cho_solve(self._factor, b, check_finite=False)
 
     def __setstate__(self, state: dict) -> None:
         # _HsT is a view on Hs's arrays (set_reactance refills Hs in place); a copy must get
@@ -195,13 +247,11 @@ class DCStateEstimator:
         zc = z - self.z0
         self._uses += 1
         if self.K is None and self._uses >= 2:
-            self.K = _cho_solve(self._factor, self.H.T * self.w ** 2,
-                                   check_finite=False)
+            self.K = _cho_solve(self._dense(), self.H.T * self.w2, check_finite=False)
         if self.K is not None:
             state = self.K @ zc
         else:
-            state = _cho_solve(self._factor, self._HsT @ (self.w ** 2 * zc),
-                                  check_finite=False)
+            state = self._gain_solve(self._HsT @ (self.w2 * zc))
         r = zc - self.Hs @ state
         theta = np.full(self.meter.net.n_bus, self.va_ref)
         theta[self.meter.model.nonref] = state
@@ -213,14 +263,14 @@ class DCStateEstimator:
         noise-free residual, the non-centrality of ``J`` under the attack (exact: the
         estimator is linear)."""
         c = np.asarray(c, float)
-        state = _cho_solve(self._factor, self._HsT @ (self.w ** 2 * c), check_finite=False)
+        state = self._gain_solve(self._HsT @ (self.w2 * c))
         r = (c - self.Hs @ state) * self.w
         return float(r @ r)
 
     def omega_diag(self) -> np.ndarray:
         """Diagonal of the residual covariance ``Omega = R - H G^-1 H'``."""
         if self._omega is None:
-            hg = _cho_solve(self._factor, self.H.T, check_finite=False)      # n x m
+            hg = _cho_solve(self._dense(), self.H.T, check_finite=False)     # n x m
             self._omega = self.meter.variances - np.einsum("ij,ji->i", self.H, hg)
         return self._omega
 

@@ -222,6 +222,7 @@ class ACPowerFlow:
         self._nr: dict[tuple, NewtonRaphson] = {}
         self._types: dict[tuple, BusTypes] = {}
         self._masks: dict[tuple, np.ndarray] = {}
+        self._layouts: dict[tuple, _CheckLayout] = {}
         self._adm = Admittances(network)
 
     def _solver(self, types: BusTypes) -> NewtonRaphson:
@@ -250,6 +251,79 @@ class ACPowerFlow:
         a = self._adm
         a.set(x)
         return a.ybus, a.yf, a.yt
+
+    def _check_layout(self, gen_on: np.ndarray, ref_gen: int | None) -> _CheckLayout:
+        key = (gen_on.tobytes(), ref_gen)
+        lay = self._layouts.get(key)
+        if lay is not None:
+            return lay
+        net = self.net
+        on = gen_on.copy()
+        types = net.types.copy()
+        if ref_gen is not None:
+            types[types == idx.REF] = idx.PV
+            types[net.gen_bus[ref_gen]] = idx.REF
+            on[ref_gen] = True
+        bt = self._bus_types(types, on)
+        at = self._at_pv_ref(bt)
+        ctrl = np.flatnonzero(on & at)
+        slack = int(bt.ref[0])
+        here = ctrl[net.gen_bus[ctrl] == slack]
+        asked = np.flatnonzero((net.gen_bus == slack) & gen_on)
+        report = int(asked[0]) if asked.size else -1
+        lay = _CheckLayout(bt=bt, nr=self._solver(bt), on_idx=np.flatnonzero(on),
+                           gen_bus_on=net.gen_bus[on], ctrl_bus=net.gen_bus[ctrl],
+                           ctrl_gen=ctrl, slack=slack, slack_others=here[1:],
+                           has_slack_gen=bool(here.size), report_gen=report,
+                           reports_slack=bool(here.size) and report == int(here[0]))
+        self._layouts[key] = lay
+        return lay
+
+    def check_supported(self, gen_on: np.ndarray, ref_gen: int | None = None) -> bool:
+        """Whether :meth:`check` reports the slack output for this availability exactly as
+        :meth:`solve` does (not when ``ref_gen`` is switched off in ``gen_on`` and another
+        generator shares its bus: :func:`~gridopt.opf.accheck.ac_check` then takes the
+        general path)."""
+        lay = self._check_layout(np.asarray(gen_on, bool), ref_gen)
+        return lay.reports_slack or lay.report_gen < 0
+
+    def check(self, *, pg: np.ndarray, qg: np.ndarray, vg: np.ndarray, pd: np.ndarray,
+              qd: np.ndarray, x: np.ndarray | None, gen_on: np.ndarray,
+              ref_gen: int | None = None, tol: float = 1e-8, max_iter: int = 10,
+              v0: np.ndarray | None = None) -> ACCheckCore:
+        """:meth:`solve` without Q limits, reduced to what an OPF's AC check reads.
+
+        The same arithmetic as :meth:`solve` (the same start, injections, Newton iterations,
+        slack output and branch flows, to the last bit), with the bus types, solver and
+        generator selections worked out once per ``(gen_on, ref_gen)`` and no per-case-row
+        result arrays: a fraction of the call overhead of :meth:`solve` on small networks.
+        """
+        net = self.net
+        lay = self._check_layout(np.asarray(gen_on, bool), ref_gen)
+        ybus, yf, yt = self._admittance(x)
+        if v0 is None:
+            controls = np.zeros(net.n_gen, bool)
+            controls[lay.ctrl_gen] = True
+            v = net.initial_voltage(vg, controls)
+        else:
+            v = np.asarray(v0, complex).copy()
+            cb = lay.ctrl_bus
+            v[cb] = vg[lay.ctrl_gen] * np.exp(1j * np.angle(v[cb]))
+        nb = net.n_bus
+        on, gb = lay.on_idx, lay.gen_bus_on
+        sbus = (np.bincount(gb, pg[on], nb) - pd) + 1j * (np.bincount(gb, qg[on], nb) - qd)
+        v, converged, it, norm = lay.nr.solve(ybus, sbus, v, tol=tol, max_iter=max_iter)
+        k = lay.slack
+        if lay.reports_slack:
+            sinj = v * np.conj(ybus @ v)
+            slack_pg = float(sinj.real[k] + pd[k] - pg[lay.slack_others].sum())
+        else:
+            slack_pg = float("nan")
+        base = net.base_mva
+        sf = v[net.f] * np.conj(yf @ v) * base
+        st = v[net.t] * np.conj(yt @ v) * base
+        return ACCheckCore(v=v, converged=converged, iterations=it, mismatch=norm, slack=k,
+                           slack_pg=slack_pg, sf=sf, st=st)
 
     def solve(self, *, pg: np.ndarray | None = None, qg: np.ndarray | None = None,
               vg: np.ndarray | None = None, pd: np.ndarray | None = None,
@@ -354,6 +428,43 @@ class ACPowerFlow:
             losses_mw=float(np.sum(sf.real + st.real)), v=v,
             q_limited=net.gen_rows[limited], q_limit_infeasible=q_infeasible,
             slack_bus=int(net.case.bus_numbers[bt.ref[0]]))
+
+
+@dataclass
+class _CheckLayout:
+    """What :meth:`ACPowerFlow.check` needs of one generator availability and slack choice,
+    worked out once: the bus types, the Newton solver, the voltage-controlling generators and
+    the generators whose output the slack bus's balance leaves to its first one."""
+
+    bt: BusTypes
+    nr: NewtonRaphson
+    on_idx: np.ndarray           # in-service generators switched on
+    gen_bus_on: np.ndarray       # their buses
+    ctrl_bus: np.ndarray         # buses of the voltage-controlling generators ...
+    ctrl_gen: np.ndarray         # ... and those generators (MATPOWER's order: the last wins)
+    slack: int                   # the (first) reference bus
+    slack_others: np.ndarray     # on-generators at it after its first one
+    has_slack_gen: bool
+    # the generator the AC check reports as the slack's (the first one of ``gen_on`` at the
+    # slack bus, -1: none), and whether it is the one whose output the balance sets
+    report_gen: int
+    reports_slack: bool
+
+
+@dataclass
+class ACCheckCore:
+    """The power flow's answer as the AC check of a dispatch reads it (p.u. unless noted):
+    the complex voltages, convergence, the slack bus (index) and its first generator's
+    active output, and the complex branch flows at both ends in MVA per in-service branch."""
+
+    v: np.ndarray
+    converged: bool
+    iterations: int
+    mismatch: float
+    slack: int
+    slack_pg: float              # p.u.; NaN when no generator is on at the slack bus
+    sf: np.ndarray               # MVA, in-service branch order
+    st: np.ndarray
 
 
 def _gen_output(net: Network, ybus: sp.csr_matrix, v: np.ndarray, pg: np.ndarray, qg: np.ndarray,

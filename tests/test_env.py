@@ -352,12 +352,21 @@ def test_a_warm_up_shorter_than_a_calibration_buffer_is_refused(steps):
 
 
 def _rebuilt_physics(monkeypatch) -> None:
-    """The pre-refill code path: every reactance change rebuilds Ybus/Yf/Yt in full
-    (Network.admittance) and the DC offset z0 from MATPOWER's B-matrices."""
+    """The reference code paths: every reactance change rebuilds Ybus/Yf/Yt in full
+    (Network.admittance) and the DC offset z0 from MATPOWER's B-matrices; the AC check runs
+    the general power flow (ac_check(fast=False)); the DC estimator factorises its gain
+    matrix by dense Cholesky (DCStateEstimator.sparse_gain = False)."""
+    import functools
+
+    import fedrl.env.core as core
+    from detection import DCStateEstimator
     from gridopt.measurement import DCMeasurementModel
     from gridopt.network import Admittances
+    from gridopt.opf.accheck import ac_check
     monkeypatch.setattr(Admittances, "PARTIAL_FRACTION", -1.0)
     monkeypatch.setattr(DCMeasurementModel, "offset", DCMeasurementModel.offset_rebuilt)
+    monkeypatch.setattr(core, "ac_check", functools.partial(ac_check, fast=False))
+    monkeypatch.setattr(DCStateEstimator, "sparse_gain", False)
 
 
 def _mtd_trajectory(env, seed: int, steps: int) -> list:
@@ -380,9 +389,11 @@ def _mtd_trajectory(env, seed: int, steps: int) -> list:
 @pytest.mark.parametrize("preset", ["ieee30", "ieee118"])
 def test_refilled_physics_gives_the_rebuilt_trajectory(preset, calibration30, monkeypatch):
     """A fixed-seed trajectory under maximal MTD with attacks on (the default configuration)
-    is the same with the per-step refills (Ybus entries of the changed branches only, z0 by
-    its linear map) as with the rebuilt matrices: flags identical, numbers to 1e-9 (the
-    refills equal the rebuilds to the last bit for the admittances and to 1e-15 for z0).
+    is the same on the fast paths (per-step refills: Ybus entries of the changed branches
+    only, z0 by its linear map; the reduced AC check; the sparse gain factorisation) as on
+    the reference ones (_rebuilt_physics): flags identical, numbers to 1e-9 (the refills and
+    the AC check equal the references to the last bit, z0 to 1e-15, the sparse LDL' the dense
+    Cholesky to ~1e-13).
     ieee118's reference angle is 30 degrees, so its z0 is not zero and the map is used."""
     if preset == "ieee30":
         calibration = calibration30

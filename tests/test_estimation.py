@@ -246,3 +246,27 @@ def test_an_unobservable_configuration_leaves_the_estimator_as_it_was(rng):
     assert est.estimate(z).J == pytest.approx(before)
     est.set_reactance(None)                             # and it still answers for x0
     assert est.estimate(z).J == pytest.approx(before)
+
+
+@pytest.mark.parametrize("name", ["case30", "case118"])
+def test_sparse_gain_factorisation_equals_the_dense_cholesky(name, rng, monkeypatch):
+    """The fixed-pattern sparse factorisation of G = H'WH gives the dense Cholesky's
+    estimates, residuals and residual rises to ~1e-12, configuration after configuration."""
+    net, meter, theta = _dc_setup(name)
+    sparse = DCStateEstimator(meter)
+    dense = DCStateEstimator(Meter(net, model="dc", sigma=0.01))
+    dense.sparse_gain = False
+    rows = np.arange(0, net.n_branch, max(1, net.n_branch // 8))
+    for _ in range(6):
+        x = net.x0.copy()
+        x[rows] *= 1.0 + rng.uniform(-0.2, 0.2, rows.size)
+        sparse.set_reactance(x)
+        dense.set_reactance(x)
+        assert sparse._sparse and not dense._sparse
+        z = meter.measure(np.deg2rad(run_dc_pf(net, x=x).va_deg), rng)
+        a, b = sparse.estimate(z), dense.estimate(z)
+        np.testing.assert_allclose(a.state, b.state, rtol=1e-11, atol=1e-12)
+        assert a.J == pytest.approx(b.J, rel=1e-10)
+        c = 0.05 * rng.standard_normal(meter.m)
+        assert sparse.residual_rise(c) == pytest.approx(dense.residual_rise(c), rel=1e-10)
+    np.testing.assert_allclose(sparse.omega_diag(), dense.omega_diag(), rtol=1e-10)

@@ -237,6 +237,48 @@ def test_ac_check_reports_voltages_loadings_losses_and_violations():
     assert not bad.converged and bad.mismatch > 1e-8
 
 
+def _same_check(a, b) -> None:
+    """Two ACCheck objects hold the same numbers to the last bit."""
+    import dataclasses
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert np.array_equal(x, y, equal_nan=True), f.name
+        elif isinstance(x, float) and np.isnan(x):
+            assert np.isnan(y), f.name
+        else:
+            assert x == y, (f.name, x, y)
+
+
+@pytest.mark.parametrize("name", ["case30", "case118"])
+def test_ac_check_fast_path_equals_the_general_power_flow(name, rng):
+    """ac_check's reduced power flow (cached layouts, no result arrays) gives exactly the
+    general path's numbers: connected and islanded, cold and warm, D-FACTS moved, loads
+    and export overridden, BES at work, and an unconverged check."""
+    case = load_case(name)
+    net_rows = np.flatnonzero(case.branch[:, idx.BR_STATUS] > 0)
+    dfacts = [DFactsLine(int(r) + 1) for r in net_rows[[2, 5, 9]]]
+    pd_bus = int(case.bus_numbers[np.argmax(case.bus[:, idx.PD])])
+    opf = DCOPF(case, dfacts=dfacts, bes=[BESUnit(pd_bus, 10.0, 3.0)],
+                boundary_bus=int(case.bus_numbers[-1]), solver="CLARABEL")
+    v_warm = None
+    pd0, qd0 = case.bus[:, idx.PD], case.bus[:, idx.QD]
+    for k in range(8):
+        islanded = k % 2 == 1
+        res = opf.solve(dx=rng.uniform(-0.2, 0.2, 3), bes_mw=[rng.uniform(-3, 3)],
+                        export_mw=float(rng.uniform(-5, 5)), islanded=islanded,
+                        ac_check=False)
+        scale = 1 + 0.05 * rng.standard_normal(pd0.size)
+        kw = {} if k % 3 == 0 else {"pd_mw": pd0 * scale, "qd_mvar": qd0 * scale,
+                                    "export_mw": float(rng.uniform(-5, 5))}
+        fast = ac_check(opf, res, v0=v_warm, **kw)
+        _same_check(fast, ac_check(opf, res, v0=v_warm, fast=False, **kw))
+        v_warm = fast.v if k % 4 else None
+    bad = ac_check(opf, res, max_iter=1)
+    assert not bad.converged
+    _same_check(bad, ac_check(opf, res, max_iter=1, fast=False))
+
+
 def test_voltage_limits_are_the_case_buses_own_unless_a_band_is_given():
     """Per-bus VMIN/VMAX in the AC check (a scalar band cannot hold case30's 1.05 and 1.1
     p.u. upper limits), one band on every bus with ``v_band``, which the SOCP obeys too."""

@@ -32,7 +32,8 @@ if TYPE_CHECKING:
 
 def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: int = 20,
              v0: np.ndarray | None = None, pd_mw: np.ndarray | None = None,
-             qd_mvar: np.ndarray | None = None, export_mw: float | None = None) -> ACCheck:
+             qd_mvar: np.ndarray | None = None, export_mw: float | None = None,
+             fast: bool = True) -> ACCheck:
     """Run the AC power flow for ``result``'s dispatch and report limits and violations.
 
     ``v0`` (complex bus voltages, e.g. the previous step's solution) warm-starts the Newton
@@ -41,6 +42,11 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
     ``export_mw`` its boundary export (see the module docstring). Raises
     :class:`~gridopt.errors.NetworkError` (a ``ValueError``) for inconsistent overrides and
     when islanded operation leaves no generator to be the AC slack.
+
+    ``fast`` (the default) runs :meth:`~gridopt.powerflow.ACPowerFlow.check`, the power flow
+    reduced to what the check reads, with the per-network selections cached; ``fast=False``
+    the general :meth:`~gridopt.powerflow.ACPowerFlow.solve` and its result arrays (the
+    reference path: the same numbers, tested to be equal).
     """
     net, base = opf.net, opf.base
     pf = opf.acpf
@@ -79,6 +85,9 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
                            "its slack, but every in-service generator is an upstream one (gen "
                            f"rows {rows}); the DC dispatch is available with ac_check=False")
     qg = result.qg[net.gen_rows] / base if result.qg is not None else qg0
+    if fast and pf.check_supported(gen_on, ref_gen):
+        return _fast_check(opf, result, pf, pg, qg, vg, pd, qd, gen_on, ref_gen, tol,
+                           max_iter, v0)
     out = pf.solve(pg=pg, qg=qg, vg=vg, pd=pd, qd=qd, x=result.reactance, gen_on=gen_on,
                    ref_gen=ref_gen, tol=tol, max_iter=max_iter, v0=v0)
     loading = out.loading_pct(net.case)
@@ -107,3 +116,70 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
                    losses_mw=out.losses_mw, slack_bus=out.slack_bus, slack_pg_mw=slack_pg,
                    slack_shift_mw=shift, v_band=opf.v_band, vmin_limit=vmin, vmax_limit=vmax,
                    violations=violations)
+
+
+def _fast_check(opf: OPFModel, result: OPFResult, pf, pg: np.ndarray, qg: np.ndarray,
+                vg: np.ndarray, pd: np.ndarray, qd: np.ndarray, gen_on: np.ndarray,
+                ref_gen: int | None, tol: float, max_iter: int,
+                v0: np.ndarray | None) -> ACCheck:
+    """:func:`ac_check` on :meth:`ACPowerFlow.check` and per-OPF constants cached on first
+    use (the same numbers as the general path)."""
+    net = opf.net
+    c = _constants(opf)
+    core = pf.check(pg=pg, qg=qg, vg=vg, pd=pd, qd=qd, x=result.reactance, gen_on=gen_on,
+                    ref_gen=ref_gen, tol=tol, max_iter=max_iter, v0=v0)
+    v = core.v
+    pos = c["rated_pos"]
+    loading = np.full(net.case.n_branch, np.nan)
+    sf, st = core.sf[pos], core.st[pos]
+    # hypot, as PowerFlowResult.loading_pct (numpy's complex abs may differ in the last bit)
+    loading[c["rated_rows"]] = 100.0 * np.maximum(np.hypot(sf.real, sf.imag),
+                                                  np.hypot(st.real, st.imag)) / c["rated_rate"]
+    vm = np.abs(v)
+    vmin, vmax = opf.vmin, opf.vmax
+    live = c["live"]
+    bus_no = c["bus_no"]
+    low = vm < vmin
+    high = vm > vmax
+    over = loading > 100.0                    # NaN (unrated, out of service) compares False
+    violations = []
+    if low.any() or high.any() or over.any():
+        violations = [Violation("voltage_low", f"bus {bus_no[i]}", float(vm[i]),
+                                float(vmin[i])) for i in np.flatnonzero(live & low)]
+        violations += [Violation("voltage_high", f"bus {bus_no[i]}", float(vm[i]),
+                                 float(vmax[i])) for i in np.flatnonzero(live & high)]
+        violations += [Violation("overload", f"branch {r + 1}", float(loading[r]), 100.0)
+                       for r in np.flatnonzero(over)]
+    lay = pf._check_layout(np.asarray(gen_on, bool), ref_gen)
+    if lay.report_gen >= 0:
+        slack_pg = core.slack_pg * net.base_mva
+        shift = slack_pg - float(result.pg[net.gen_rows[lay.report_gen]])
+    else:
+        slack_pg = shift = float("nan")
+    vm_live = vm if c["all_live"] else vm[live]
+    rated = loading[c["rated_rows"]]
+    return ACCheck(v=v, converged=core.converged, iterations=core.iterations,
+                   mismatch=core.mismatch, vm=vm, va_deg=np.rad2deg(np.angle(v)),
+                   loading_pct=loading, vm_min=float(vm_live.min()),
+                   vm_max=float(vm_live.max()),
+                   max_loading_pct=float(np.nanmax(rated)) if np.isfinite(rated).any()
+                   else float("nan"),
+                   losses_mw=float(np.sum(core.sf.real + core.st.real)),
+                   slack_bus=int(bus_no[core.slack]), slack_pg_mw=float(slack_pg),
+                   slack_shift_mw=float(shift), v_band=opf.v_band, vmin_limit=vmin,
+                   vmax_limit=vmax, violations=violations)
+
+
+def _constants(opf: OPFModel) -> dict:
+    """The AC check's per-OPF constants: rated in-service branches (positions, case rows,
+    ratings), live buses, bus numbers."""
+    c = opf.__dict__.get("_accheck_constants")
+    if c is None:
+        net = opf.net
+        rate = net.case.branch[net.branch_rows, idx.RATE_A]
+        pos = np.flatnonzero(rate > 0)
+        live = net.types != idx.NONE
+        c = {"rated_pos": pos, "rated_rows": net.branch_rows[pos], "rated_rate": rate[pos],
+             "live": live, "all_live": bool(live.all()), "bus_no": net.case.bus_numbers}
+        opf.__dict__["_accheck_constants"] = c
+    return c
