@@ -334,7 +334,47 @@ class MultiStatDetector:
                               score=self.score(stats), n_votes=n)
 
     def score(self, stats: dict[str, float]) -> float:
-        """The soft-vote score ``eta`` in [0, 1] (see the module docstring)."""
+        """The soft-vote score ``eta`` in [0, 1] (see the module docstring): every test's
+        probability in one vectorised call on constants cached per calibration, the
+        Poisson-binomial tail over the voting tests in plain floats."""
+        tests, solo, log_thr, width = self._score_constants()
+        s = np.maximum(np.array([stats[t] for t in tests], float), 1e-300)
+        probs = expit(_LOGIT_001 * (np.log(s) - log_thr) / width).tolist()
+        quiet_solo = 1.0
+        voting = []
+        for p, is_solo in zip(probs, solo):
+            if is_solo:
+                quiet_solo *= 1.0 - p
+            else:
+                voting.append(p)
+        # Poisson-binomial: P(N >= tau) by dynamic programming over the voting tests
+        dist = [1.0] + [0.0] * len(voting)
+        for p in voting:
+            q = 1.0 - p
+            for k in range(len(dist) - 1, 0, -1):
+                dist[k] = dist[k] * q + dist[k - 1] * p
+            dist[0] *= q
+        vote = float(sum(dist[self.config.tau_vote:])) if voting else 0.0
+        return min(max(1.0 - quiet_solo * (1.0 - vote), 0.0), 1.0)
+
+    def _score_constants(self) -> tuple:
+        """``(tests, solo flags, log thresholds, widths)`` of :meth:`score`, recomputed
+        whenever the thresholds, medians or tests change."""
+        cfg = self.config
+        key = (cfg.tests, cfg.solo, tuple(self.thresholds[t] for t in cfg.tests),
+               tuple(self.medians[t] for t in cfg.tests))
+        cached = self.__dict__.get("_score_cache")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        thr = np.array([self.thresholds[t] for t in cfg.tests], float)
+        med = np.array([self.medians[t] for t in cfg.tests], float)
+        width = np.array([np.log(t / m) if t > m > 0 else 1.0 for t, m in zip(thr, med)])
+        out = (cfg.tests, tuple(t in cfg.solo for t in cfg.tests), np.log(thr), width)
+        self.__dict__["_score_cache"] = (key, out)
+        return out
+
+    def _score_reference(self, stats: dict[str, float]) -> float:
+        """:meth:`score` test by test (the reference it is tested against)."""
         cfg = self.config
         probs, quiet_solo = [], 1.0
         for t in cfg.tests:
@@ -346,7 +386,6 @@ class MultiStatDetector:
                 quiet_solo *= 1.0 - p
             else:
                 probs.append(p)
-        # Poisson-binomial: P(N >= tau) by dynamic programming over the voting tests
         dist = np.zeros(len(probs) + 1)
         dist[0] = 1.0
         for p in probs:

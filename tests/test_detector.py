@@ -254,3 +254,23 @@ def test_a_restored_detector_takes_a_new_decision_rule_and_refuses_other_setting
     assert solo.config.solo == ("chi2",)
     with pytest.raises(CalibrationError, match="percentile"):
         MultiStatDetector.from_state_dict(state, replace(cfg, percentile=95.0))
+
+
+@pytest.mark.parametrize("solo,tau", [(("chi2",), 2), ((), 1), ((), 3),
+                                      (("magnitude", "mahalanobis", "chi2"), 1)])
+def test_the_vectorised_score_equals_the_test_by_test_reference(solo, tau):
+    """score(): one vectorised call on cached constants, the same eta as the test-by-test
+    computation (to 1e-15), across decision rules and after a recalibration."""
+    rng = np.random.default_rng(11)
+    m = 30
+    det = MultiStatDetector(m, DetectorConfig(tests=("magnitude", "mahalanobis", "chi2"),
+                                              tau_vote=tau, solo=solo))
+    for round_ in range(2):
+        Z = 1 + 0.01 * rng.normal(size=(200, m))
+        det.calibrate(Z, J=rng.chisquare(20 + round_, 200))
+        for _ in range(50):
+            z = 1 + 0.01 * (1 + 3 * rng.random()) * rng.normal(size=m)
+            stats = det.statistics(z, J=float(rng.chisquare(20) * (1 + 3 * rng.random())))
+            assert det.score(stats) == pytest.approx(det._score_reference(stats), abs=1e-15)
+        stats = dict.fromkeys(stats, 0.0)                   # the 1e-300 floor
+        assert det.score(stats) == pytest.approx(det._score_reference(stats), abs=1e-15)
