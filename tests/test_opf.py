@@ -658,6 +658,38 @@ def test_case2869pegase_re_solves_end_decisively_without_a_refined_repeat():
         assert out.status == "optimal" and not out.refined, (out.status, out.iterations)
 
 
+def test_case2869pegase_re_solves_with_new_dfacts_set_points_and_loads_are_reliable():
+    """Issue: re-solves of the big cases with changed D-FACTS set-points and loads ended
+    'NumericalError' (case9241pegase, 3 of 10) or needed a refined repeat (case2869pegase's
+    10th of these, case9241pegase's 8 of 10) at Clarabel's static regularisation 1e-8; at
+    CLARABEL_LARGE_STATIC_REG every one is 'optimal' at the first attempt and its objective
+    is the one a fresh solver set up on the same data finds. The inputs are
+    bench_bigcases.py's (12 D-FACTS lines, loads within 5 %, seed 0)."""
+    from gridopt.opf.compiled import CLARABEL_LARGE_STATIC_REG
+    case = matpower_case("case2869pegase")
+    rows = np.linspace(1, case.n_branch, 12, dtype=int)
+    devices = [DFactsLine(int(r), -0.2, 0.2) for r in rows]
+    opf = DCOPF(case, dfacts=devices)
+    fresh = DCOPF(case, dfacts=devices)
+    assert opf.solver == "CLARABEL" and opf.compiled.n + opf.compiled.m >= 20000
+    opf.solve(ac_check=False)
+    assert opf.compiled._clarabel.get_settings().static_regularization_constant \
+        == CLARABEL_LARGE_STATIC_REG
+    rng = np.random.default_rng(0)
+    pd0 = opf.pd0 * opf.base
+    for k in range(10):
+        dx = rng.uniform(-0.2, 0.2, len(devices))
+        pd = pd0 * rng.uniform(0.95, 1.05, pd0.size)
+        res = opf.solve(dx=dx, pd_mw=pd, ac_check=False)
+        out = opf.compiled.last_outcome
+        assert out.status == "optimal" and not out.refined, (k, out.status, out.iterations)
+        if k % 3 == 0:                  # a solver set up afresh on these data
+            fresh.compiled.reset_solver()
+            ref = fresh.solve(dx=dx, pd_mw=pd, ac_check=False)
+            # (the dispatch itself is not unique: linear costs leave a face of optima)
+            assert res.total_cost == pytest.approx(ref.total_cost, rel=1e-9)
+
+
 def test_a_bes_setpoint_beyond_the_power_limit_is_refused_not_solved():
     """Issue 12: 1e9 MW came back 'optimal' at 5.087 MW above the 3 MW limit (the deviation
     penalty wrecked the numerics); a set-point outside [-p_mw, p_mw] never reaches the solver."""

@@ -76,6 +76,18 @@ _CLARABEL_DECISIVE = ("Solved", "PrimalInfeasible", "DualInfeasible")
 # repeated with refinement (median 72 ms); faer's factorisation solves every one in the same 12
 # iterations (42 ms, objectives equal to 1e-8). Below it QDLDL is as fast or faster.
 CLARABEL_FAER_ABOVE = 20000
+# ... and the static regularisation of its KKT factorisation raised from Clarabel's 1e-8 to
+# this. The large cases' data span ~8 orders of magnitude (case9241pegase's DC OPF: |A| from
+# 1e-4 to 3e4, P up to 5e6, q up to 9e5); near the optimum, where the barrier terms of the
+# KKT diagonal spread further, faer's LDL' on a 1e-8 shift loses the step: with changed D-FACTS
+# set-points and loads 3 of 10 case9241pegase re-solves ended 'NumericalError' (step length 0
+# at iteration 12 with gap and residuals at 1e-5 .. 1e-8) and 5 more 'AlmostSolved' after a
+# refined repeat (24-29 iterations, ~500 ms). At 1e-7 every one of them ends 'Solved' in 14
+# iterations without refinement (~200 ms), objectives equal to a fresh setup's to 1e-12;
+# case2869pegase's refined repeat (1 in 10) goes too, each in 12 iterations. The residuals
+# Clarabel tests are the unregularised problem's, so the answers keep the tolerances below.
+# Small problems (the environment's) keep the default: their trajectories stay as they were.
+CLARABEL_LARGE_STATIC_REG = 1e-7
 
 
 @dataclass
@@ -201,6 +213,7 @@ class CompiledProblem:
         # a real share of a 1 ms re-solve, so it is used only on the Problem.solve path
         self.values: dict[int, np.ndarray] = {
             p.id: np.asarray(p.value, float) for p in self.parameters if p.value is not None}
+        self._shapes: dict[int, tuple[int, ...]] = {}
         t0 = time.perf_counter()
         if self.solver in FAST_SOLVERS:
             limit = memory_limit_bytes(memory_limit_gib)
@@ -322,7 +335,10 @@ class CompiledProblem:
     def set_value(self, param: cp.Parameter, value: np.ndarray | float) -> None:
         """Set a parameter's value for the next solve (shape checked, no other validation)."""
         arr = np.asarray(value, float)
-        if arr.shape != param.shape:
+        shape = self._shapes.get(param.id)
+        if shape is None:
+            shape = self._shapes[param.id] = param.shape
+        if arr.shape != shape:
             raise ValueError(f"parameter '{param.name()}' needs shape {param.shape}, "
                              f"got {arr.shape}")
         self.values[param.id] = arr
@@ -505,6 +521,7 @@ class CompiledProblem:
             st.iterative_refinement_enable = False
             if self.n + self.m >= CLARABEL_FAER_ABOVE:
                 st.direct_solve_method = "faer"
+                st.static_regularization_constant = CLARABEL_LARGE_STATIC_REG
             for k, v in self.settings.items():
                 setattr(st, k, v)
             cones = []
