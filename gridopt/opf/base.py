@@ -424,10 +424,10 @@ class OPFModel:
             if arr.size != len(self.dfacts):
                 raise NetworkError(f"dx has {arr.size} entries, the OPF has {len(self.dfacts)} "
                                    "D-FACTS devices")
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             raise NetworkError("dx contains NaN or Inf")
         lo, hi = self._dx_bounds
-        if np.any(arr < lo - 1e-12) or np.any(arr > hi + 1e-12):
+        if (arr < lo - 1e-12).any() or (arr > hi + 1e-12).any():
             k = int(np.flatnonzero((arr < lo - 1e-12) | (arr > hi + 1e-12))[0])
             raise NetworkError(f"dx = {arr[k]:g} on branch row {self.dfacts[k].row} is outside "
                                f"[{lo[k]:g}, {hi[k]:g}]")
@@ -438,6 +438,20 @@ class OPFModel:
     def _dx_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return (np.array([d.dx_min for d in self.dfacts]),
                 np.array([d.dx_max for d in self.dfacts]))
+
+    @functools.cached_property
+    def _bes_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per BES unit: its power limit (MW) and energy capacity (MWh)."""
+        return (np.array([u.p_mw for u in self.bes], float),
+                np.array([u.e_mwh for u in self.bes], float))
+
+    @functools.cached_property
+    def _bes_buses(self) -> np.ndarray:
+        return np.array([u.bus for u in self.bes], dtype=np.int64)
+
+    @functools.cached_property
+    def _bes_wear(self) -> np.ndarray:
+        return np.array([u.degradation_cost for u in self.bes], float)
 
     @functools.cached_property
     def _bes_constants(self) -> tuple[np.ndarray, ...]:
@@ -474,12 +488,13 @@ class OPFModel:
         self._set(self.p_shed_q, np.where(positive, qd[self.load_bus], 0.0))
         if nbes:
             setpoint_mw = _vector(bes_mw, nbes, "bes_mw", np.zeros(nbes))
-            for k, u in enumerate(self.bes):
-                # a set-point beyond the power limit is refused, never handed to the solver: its
-                # deviation penalty would then dwarf every other term and wreck the numerics
-                if abs(setpoint_mw[k]) > u.p_mw * (1 + 1e-9):
-                    raise NetworkError(f"BES {k} at bus {u.bus}: set-point {setpoint_mw[k]:g} MW "
-                                       f"outside its range [{-u.p_mw:g}, {u.p_mw:g}] MW")
+            p_max, e_max = self._bes_limits
+            # a set-point beyond the power limit is refused, never handed to the solver: its
+            # deviation penalty would then dwarf every other term and wreck the numerics
+            for k in np.flatnonzero(np.abs(setpoint_mw) > p_max * (1 + 1e-9)):
+                u = self.bes[k]
+                raise NetworkError(f"BES {k} at bus {u.bus}: set-point {setpoint_mw[k]:g} MW "
+                                   f"outside its range [{-u.p_mw:g}, {u.p_mw:g}] MW")
             setpoint = setpoint_mw / self.base
             self._bes_setpoint = setpoint
             self._set(self.p_ch_set, np.maximum(-setpoint, 0.0))
@@ -490,10 +505,10 @@ class OPFModel:
             weights[2] = np.where(setpoint < 0, against, 1.0)    # discharging when told to charge
             self._set(self.p_dev_w, weights)
             soc = _vector(soc_mwh, nbes, "soc_mwh", mid)
-            for k, u in enumerate(self.bes):
-                if soc[k] < -1e-9 or soc[k] > u.e_mwh + 1e-9:
-                    raise NetworkError(f"BES {k} at bus {u.bus}: state of charge {soc[k]:g} MWh "
-                                       f"outside [0, {u.e_mwh:g}]")
+            for k in np.flatnonzero((soc < -1e-9) | (soc > e_max + 1e-9)):
+                u = self.bes[k]
+                raise NetworkError(f"BES {k} at bus {u.bus}: state of charge {soc[k]:g} MWh "
+                                   f"outside [0, {u.e_mwh:g}]")
             self._set(self.p_soc, soc / self.base)
         elif bes_mw is not None and len(bes_mw):
             raise NetworkError("bes_mw given but the OPF was built without BES units")
@@ -627,14 +642,16 @@ class OPFModel:
             soc_next = soc + self.dt_h * (eta_c * ch - dis / eta_d)
         else:
             ch = dis = soc = setp = p_net = dev = soc_next = np.zeros(0)
-        bes = BESDispatch(bus=np.array([u.bus for u in self.bes], dtype=np.int64),
+        bes = BESDispatch(bus=self._bes_buses.copy(),
                           setpoint_mw=setp, p_mw=p_net, deviation_mw=dev, charge_mw=ch,
                           discharge_mw=dis, soc_mwh=soc, soc_next_mwh=soc_next)
         gen_cost = self.costs.value(pg)
         if islanded and self.upstream.size:
             # the upstream generators are disconnected: their no-load cost is not incurred
             gen_cost -= float(np.sum(self.costs.c0[self.upstream]))
-        wear = float(sum(u.degradation_cost * (c + d) for u, c, d in zip(self.bes, ch, dis)))
+        wear = 0.0
+        for w, c, d in zip(self._bes_wear.tolist(), ch.tolist(), dis.tolist()):
+            wear += w * (c + d)             # the same sum, term by term, as over the units
         objective = gen_cost + wear
         res = OPFResult(status=out.status, formulation=self.formulation, solver=out.solver,
                         objective=objective, generation_cost=gen_cost,
@@ -681,6 +698,6 @@ def _vector(value: np.ndarray | None, n: int, name: str, default: np.ndarray) ->
     arr = np.asarray(value, float).ravel()
     if arr.size != n:
         raise NetworkError(f"{name} has {arr.size} entries, expected {n}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise NetworkError(f"{name} contains NaN or Inf")
     return arr

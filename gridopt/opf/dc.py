@@ -119,7 +119,7 @@ class DCOPF(OPFModel):
     def _network_result(self, out: SolveOutcome, res: OPFResult) -> None:
         net, base = self.net, self.base
         th = out.values[self.theta.id]
-        b = net.dc_susceptance(res.reactance)
+        b = 1.0 / (res.reactance * net.tap_ratio)     # dc_susceptance: x checked already
         flows = b * (self._A @ th - net.shift_rad)
         res.flow_mw[net.branch_rows] = flows * base
         for lines, s in self._limited.values():
