@@ -88,6 +88,10 @@ CLARABEL_FAER_ABOVE = 20000
 # Clarabel tests are the unregularised problem's, so the answers keep the tolerances below.
 # Small problems (the environment's) keep the default: their trajectories stay as they were.
 CLARABEL_LARGE_STATIC_REG = 1e-7
+# ... and its tolerances Clarabel's defaults (1e-8, not the 1e-9 of the small problems): one
+# interior-point iteration fewer on case2869pegase (11 of 12, ~8 % of a re-solve), objectives
+# within 7e-10 of the 1e-9 answers, far below what a dispatch in MW and $/h needs
+CLARABEL_LARGE_TOL = 1e-8
 
 
 @dataclass
@@ -522,6 +526,7 @@ class CompiledProblem:
             if self.n + self.m >= CLARABEL_FAER_ABOVE:
                 st.direct_solve_method = "faer"
                 st.static_regularization_constant = CLARABEL_LARGE_STATIC_REG
+                st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = CLARABEL_LARGE_TOL
             for k, v in self.settings.items():
                 setattr(st, k, v)
             cones = []
