@@ -290,16 +290,19 @@ class ACPowerFlow:
     def check(self, *, pg: np.ndarray, qg: np.ndarray, vg: np.ndarray, pd: np.ndarray,
               qd: np.ndarray, x: np.ndarray | None, gen_on: np.ndarray,
               ref_gen: int | None = None, tol: float = 1e-8, max_iter: int = 10,
-              v0: np.ndarray | None = None) -> ACCheckCore:
+              v0: np.ndarray | None = None, layout: _CheckLayout | None = None
+              ) -> ACCheckCore:
         """:meth:`solve` without Q limits, reduced to what an OPF's AC check reads.
 
         The same arithmetic as :meth:`solve` (the same start, injections, Newton iterations,
         slack output and branch flows, to the last bit), with the bus types, solver and
         generator selections worked out once per ``(gen_on, ref_gen)`` and no per-case-row
         result arrays: a fraction of the call overhead of :meth:`solve` on small networks.
+        ``layout`` is :meth:`_check_layout` of ``(gen_on, ref_gen)`` when the caller holds it.
         """
         net = self.net
-        lay = self._check_layout(np.asarray(gen_on, bool), ref_gen)
+        lay = layout if layout is not None else self._check_layout(np.asarray(gen_on, bool),
+                                                                    ref_gen)
         ybus, yf, yt = self._admittance(x)
         if v0 is None:
             controls = np.zeros(net.n_gen, bool)

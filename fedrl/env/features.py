@@ -78,22 +78,24 @@ class ObservationBuilder:
     def build(self, x: ObsInputs) -> np.ndarray:
         soc = x.soc_frac if x.soc_frac.size else np.zeros(1)
         angle = 2 * np.pi * (x.step % self.k_steps) / self.k_steps
-        parts = [
-            (np.asarray(x.vm, float) - 1.0) / 0.1,
-            np.asarray(x.pg_mw, float) / self.pmax,
-            np.asarray(x.pd_mw, float) / self.peak,
-            [soc.mean(), soc.min(), soc.max(), float(np.sum(x.bes_mw)) / self.bes_total],
-            [x.eta],
-            [float(x.islanded), x.hold / self.t_iso_min],
-            [x.export_mw / self.tie_capacity, x.gross_tie_mw / self.tie_capacity],
-            [10.0 * x.imbalance_mw / self.load_scale],
-            [np.sin(angle), np.cos(angle)],
-            [x.mtd_effort],
-        ]
-        obs = np.concatenate([np.asarray(p, float).ravel() for p in parts])
+        nb, ng = self.n_bus, self.n_gen
+        obs = np.empty(self.size)
+        # the per-bus and per-generator blocks computed into their slices, the scalars after
+        np.subtract(x.vm, 1.0, out=obs[:nb])
+        obs[:nb] /= 0.1
+        np.divide(x.pg_mw, self.pmax, out=obs[nb:nb + ng])
+        np.divide(x.pd_mw, self.peak, out=obs[nb + ng:2 * nb + ng])
+        obs[2 * nb + ng:] = (
+            soc.mean(), soc.min(), soc.max(), float(np.sum(x.bes_mw)) / self.bes_total,
+            x.eta,
+            float(x.islanded), x.hold / self.t_iso_min,
+            x.export_mw / self.tie_capacity, x.gross_tie_mw / self.tie_capacity,
+            10.0 * x.imbalance_mw / self.load_scale,
+            np.sin(angle), np.cos(angle),
+            x.mtd_effort)
         finite = np.isfinite(obs)
         if not finite.all():
             self.nonfinite += int(np.sum(~finite))
             obs = np.nan_to_num(obs, nan=0.0, posinf=CLIP, neginf=-CLIP)
-        self.clipped += int(np.sum(finite & (np.abs(obs) > CLIP)))
+        self.clipped += int(np.count_nonzero(finite & (np.abs(obs) > CLIP)))
         return np.clip(obs, -CLIP, CLIP).astype(np.float32)

@@ -48,11 +48,15 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
     the general :meth:`~gridopt.powerflow.ACPowerFlow.solve` and its result arrays (the
     reference path: the same numbers, tested to be equal).
     """
+    if (pd_mw is None) != (qd_mvar is None):
+        raise NetworkError("pass both pd_mw and qd_mvar, or neither")
+    if fast and pd_mw is not None and result.vm is None and result.qg is None:
+        out = _fast_entry(opf, result, tol, max_iter, v0, pd_mw, qd_mvar, export_mw)
+        if out is not None:
+            return out
     net, base = opf.net, opf.base
     pf = opf.acpf
     pg = result.pg[net.gen_rows] / base
-    if (pd_mw is None) != (qd_mvar is None):
-        raise NetworkError("pass both pd_mw and qd_mvar, or neither")
     if pd_mw is not None:
         pd = np.asarray(pd_mw, float) / base
         qd = np.asarray(qd_mvar, float) / base
@@ -118,6 +122,48 @@ def ac_check(opf: OPFModel, result: OPFResult, *, tol: float = 1e-8, max_iter: i
                    violations=violations)
 
 
+def _fast_entry(opf: OPFModel, result: OPFResult, tol: float, max_iter: int,
+                v0: np.ndarray | None, pd_mw: np.ndarray, qd_mvar: np.ndarray,
+                export_mw: float | None) -> ACCheck | None:
+    """:func:`ac_check` of a DC dispatch with the loads given, its inputs prepared with the
+    per-OPF constants (generator availability and slack per islanding state, whether the BES
+    buses are distinct): the general path's numbers. None where that path must decide (an
+    islanded dispatch without a local slack, an availability :meth:`check` cannot report)."""
+    net, base = opf.net, opf.base
+    c = _constants(opf)
+    lay_key = bool(result.islanded and opf.upstream.size)
+    entry = c["layouts"].get(lay_key)
+    if entry is None:
+        gen_on = np.ones(net.n_gen, bool)
+        ref_gen = None
+        if lay_key:
+            gen_on[opf.upstream] = False
+            ref_gen = opf.island_slack
+        ok = (ref_gen is not None or gen_on.any()) and opf.acpf.check_supported(gen_on, ref_gen)
+        entry = c["layouts"][lay_key] = (gen_on, ref_gen, ok)
+    gen_on, ref_gen, ok = entry
+    if not ok:
+        return None
+    pd = np.asarray(pd_mw, float) / base
+    qd = np.asarray(qd_mvar, float) / base
+    if pd.shape != (net.n_bus,) or qd.shape != (net.n_bus,):
+        raise NetworkError(f"pd_mw and qd_mvar need {net.n_bus} entries")
+    export = result.export_mw if export_mw is None else float(export_mw)
+    if opf.boundary_index is not None:
+        pd[opf.boundary_index] += export / base
+    if len(opf.bes):
+        if c["bes_distinct"]:            # pd - x is pd + (-x): add.at's numbers
+            pd[opf.bes_bus] -= result.bes.p_mw / base
+        else:
+            np.add.at(pd, opf.bes_bus, -result.bes.p_mw / base)
+    gen = net.case.gen
+    vg = gen[net.gen_rows, idx.VG]
+    qg = gen[net.gen_rows, idx.QG] / base
+    pg = result.pg[net.gen_rows] / base
+    return _fast_check(opf, result, opf.acpf, pg, qg, vg, pd, qd, gen_on, ref_gen, tol,
+                       max_iter, v0)
+
+
 def _fast_check(opf: OPFModel, result: OPFResult, pf, pg: np.ndarray, qg: np.ndarray,
                 vg: np.ndarray, pd: np.ndarray, qd: np.ndarray, gen_on: np.ndarray,
                 ref_gen: int | None, tol: float, max_iter: int,
@@ -126,8 +172,9 @@ def _fast_check(opf: OPFModel, result: OPFResult, pf, pg: np.ndarray, qg: np.nda
     use (the same numbers as the general path)."""
     net = opf.net
     c = _constants(opf)
+    lay = pf._check_layout(gen_on, ref_gen)
     core = pf.check(pg=pg, qg=qg, vg=vg, pd=pd, qd=qd, x=result.reactance, gen_on=gen_on,
-                    ref_gen=ref_gen, tol=tol, max_iter=max_iter, v0=v0)
+                    ref_gen=ref_gen, tol=tol, max_iter=max_iter, v0=v0, layout=lay)
     v = core.v
     pos = c["rated_pos"]
     loading = np.full(net.case.n_branch, np.nan)
@@ -150,7 +197,6 @@ def _fast_check(opf: OPFModel, result: OPFResult, pf, pg: np.ndarray, qg: np.nda
                                  float(vmax[i])) for i in np.flatnonzero(live & high)]
         violations += [Violation("overload", f"branch {r + 1}", float(loading[r]), 100.0)
                        for r in np.flatnonzero(over)]
-    lay = pf._check_layout(np.asarray(gen_on, bool), ref_gen)
     if lay.report_gen >= 0:
         slack_pg = core.slack_pg * net.base_mva
         shift = slack_pg - float(result.pg[net.gen_rows[lay.report_gen]])
@@ -158,12 +204,13 @@ def _fast_check(opf: OPFModel, result: OPFResult, pf, pg: np.ndarray, qg: np.nda
         slack_pg = shift = float("nan")
     vm_live = vm if c["all_live"] else vm[live]
     rated = loading[c["rated_rows"]]
+    top = float(rated.max()) if rated.size else float("nan")
+    if top != top:                           # a NaN among them: nanmax, as the general path
+        top = float(np.nanmax(rated)) if np.isfinite(rated).any() else float("nan")
     return ACCheck(v=v, converged=core.converged, iterations=core.iterations,
                    mismatch=core.mismatch, vm=vm, va_deg=np.rad2deg(np.angle(v)),
                    loading_pct=loading, vm_min=float(vm_live.min()),
-                   vm_max=float(vm_live.max()),
-                   max_loading_pct=float(np.nanmax(rated)) if np.isfinite(rated).any()
-                   else float("nan"),
+                   vm_max=float(vm_live.max()), max_loading_pct=top,
                    losses_mw=float(np.sum(core.sf.real + core.st.real)),
                    slack_bus=int(bus_no[core.slack]), slack_pg_mw=float(slack_pg),
                    slack_shift_mw=float(shift), v_band=opf.v_band, vmin_limit=vmin,
@@ -180,6 +227,7 @@ def _constants(opf: OPFModel) -> dict:
         pos = np.flatnonzero(rate > 0)
         live = net.types != idx.NONE
         c = {"rated_pos": pos, "rated_rows": net.branch_rows[pos], "rated_rate": rate[pos],
-             "live": live, "all_live": bool(live.all()), "bus_no": net.case.bus_numbers}
+             "live": live, "all_live": bool(live.all()), "bus_no": net.case.bus_numbers,
+             "bes_distinct": np.unique(opf.bes_bus).size == len(opf.bes_bus), "layouts": {}}
         opf.__dict__["_accheck_constants"] = c
     return c
