@@ -92,6 +92,10 @@ CLARABEL_LARGE_STATIC_REG = 1e-7
 # interior-point iteration fewer on case2869pegase (11 of 12, ~8 % of a re-solve), objectives
 # within 7e-10 of the 1e-9 answers, far below what a dispatch in MW and $/h needs
 CLARABEL_LARGE_TOL = 1e-8
+# ... and its q and b updated only where a parameter moves them (case2869pegase: 2,871 of b's
+# 14,729 rows). Not below: a partial update moves Clarabel's iterates by ~4e-11 relative
+# against a full one (what it recomputes on a full update), and the environment's
+# trajectories stay as they were.
 
 
 @dataclass
@@ -319,6 +323,10 @@ class CompiledProblem:
         # a solver update of those alone is ~4x cheaper (Clarabel rescales what it is sent)
         self._P_par = _parametric_rows(self._P_map)
         self._A_par = _parametric_rows(self._A_map)
+        # the entries of q and b a parameter moves: large problems update only these (see
+        # CLARABEL_PARTIAL_QB_ABOVE)
+        self._q_par = _parametric_rows(self._q_map)
+        self._b_par = np.asarray(self._b_pos, np.int64)[_parametric_rows(self._b_map)]
         self._check_against_cvxpy(prog)
 
     def _check_against_cvxpy(self, prog: object) -> None:
@@ -542,7 +550,12 @@ class CompiledProblem:
                 mats["P"] = (self._P_par, p[self._P_par])
             if self._A_par.size:
                 mats["A"] = (self._A_par, -a[self._A_par])
-            self._clarabel.update(q=q, b=b, **mats)
+            if self.n + self.m >= CLARABEL_FAER_ABOVE and getattr(self, "_q_par", None) is not None:
+                mats["q"] = (self._q_par, q[self._q_par])
+                mats["b"] = (self._b_par, b[self._b_par])
+            else:
+                mats.update(q=q, b=b)
+            self._clarabel.update(**mats)
         sol = self._clarabel.solve()
         iters, refined = int(sol.iterations), False
         if self._refine_on_failure and str(sol.status) not in _CLARABEL_DECISIVE:
