@@ -645,7 +645,8 @@ def test_reading_the_tensors_takes_memory_linear_in_their_entries():
 
 def test_case2869pegase_re_solves_end_decisively_without_a_refined_repeat():
     """QDLDL's factorisation leaves half of these re-solves 'AlmostSolved' and repeated with
-    refinement; from CLARABEL_FAER_ABOVE on, faer's solves each in one attempt."""
+    refinement at Clarabel's static regularisation 1e-8; from CLARABEL_LARGE_ABOVE on, at
+    CLARABEL_LARGE_STATIC_REG, each is solved in one attempt."""
     opf = DCOPF(matpower_case("case2869pegase"))
     assert opf.solver == "CLARABEL"
     rng = np.random.default_rng(0)

@@ -71,31 +71,30 @@ OSQP_REFINE_EPS = 1e-9
 # decisively (solved, infeasible or unbounded) is repeated with refinement on, so speed
 # never costs a verdict. A caller that sets ``iterative_refinement_enable`` decides alone.
 _CLARABEL_DECISIVE = ("Solved", "PrimalInfeasible", "DualInfeasible")
-# Clarabel's KKT solver: QDLDL by default, faer from this many variables plus constraint rows
-# on. On case2869pegase's DC OPF (22,156) half of QDLDL's re-solves end 'AlmostSolved' and are
-# repeated with refinement (median 72 ms); faer's factorisation solves every one in the same 12
-# iterations (42 ms, objectives equal to 1e-8). Below it QDLDL is as fast or faster.
-CLARABEL_FAER_ABOVE = 20000
-# ... and the static regularisation of its KKT factorisation raised from Clarabel's 1e-8 to
-# this. The large cases' data span ~8 orders of magnitude (case9241pegase's DC OPF: |A| from
-# 1e-4 to 3e4, P up to 5e6, q up to 9e5); near the optimum, where the barrier terms of the
-# KKT diagonal spread further, faer's LDL' on a 1e-8 shift loses the step: with changed D-FACTS
-# set-points and loads 3 of 10 case9241pegase re-solves ended 'NumericalError' (step length 0
-# at iteration 12 with gap and residuals at 1e-5 .. 1e-8) and 5 more 'AlmostSolved' after a
-# refined repeat (24-29 iterations, ~500 ms). At 1e-7 every one of them ends 'Solved' in 14
-# iterations without refinement (~200 ms), objectives equal to a fresh setup's to 1e-12;
-# case2869pegase's refined repeat (1 in 10) goes too, each in 12 iterations. The residuals
-# Clarabel tests are the unregularised problem's, so the answers keep the tolerances below.
-# Small problems (the environment's) keep the default: their trajectories stay as they were.
+# Large problems (from this many variables plus constraint rows on: case2869pegase's DC OPF
+# has 22,156) get the settings below; smaller ones (the environment's) keep the defaults of
+# _solve_clarabel, so their trajectories stay as they were.
+CLARABEL_LARGE_ABOVE = 20000
+# The static regularisation of the KKT factorisation, raised from Clarabel's 1e-8. The large
+# cases' data span ~8 orders of magnitude (case9241pegase's DC OPF: |A| from 1e-4 to 3e4, P up
+# to 5e6, q up to 9e5); near the optimum, where the barrier terms spread the KKT diagonal
+# further, an LDL' on a 1e-8 shift loses the step. With changed D-FACTS set-points and loads,
+# 3 of 10 case9241pegase re-solves ended 'NumericalError' under faer (step length 0 at
+# iteration 12, gap and residuals at 1e-5 .. 1e-8) and 5 more 'AlmostSolved' after a refined
+# repeat (24-29 iterations, ~500 ms); under QDLDL half of case2869pegase's re-solves ended
+# 'AlmostSolved' and were repeated (which is why faer had been chosen for large problems). At
+# 1e-7 every one of them ends 'Solved' without refinement, with QDLDL as with faer, objectives
+# equal to a fresh setup's to 1e-12; QDLDL is then the faster (case2869pegase 38 against
+# 42 ms, case9241pegase 156 against 177 ms, the same iterations), so it stays the KKT solver.
+# Clarabel tests the unregularised problem's residuals: the answers keep the tolerances below.
 CLARABEL_LARGE_STATIC_REG = 1e-7
-# ... and its tolerances Clarabel's defaults (1e-8, not the 1e-9 of the small problems): one
-# interior-point iteration fewer on case2869pegase (11 of 12, ~8 % of a re-solve), objectives
-# within 7e-10 of the 1e-9 answers, far below what a dispatch in MW and $/h needs
+# Their tolerances are Clarabel's defaults (1e-8, not the 1e-9 of the small problems): one
+# interior-point iteration fewer (case2869pegase 11 of 12, case9241pegase 13 of 14), objectives
+# within 7e-10 of the 1e-9 answers, far below what a dispatch in MW and $/h needs.
 CLARABEL_LARGE_TOL = 1e-8
-# ... and its q and b updated only where a parameter moves them (case2869pegase: 2,871 of b's
-# 14,729 rows). Not below: a partial update moves Clarabel's iterates by ~4e-11 relative
-# against a full one (what it recomputes on a full update), and the environment's
-# trajectories stay as they were.
+# Their q and b are updated only where a parameter moves them (case2869pegase: 2,871 of b's
+# 14,729 rows; ~1.4 ms of a re-solve). Not below: a partial update moves Clarabel's iterates
+# by ~4e-11 relative against a full one (what it recomputes on a full update).
 
 
 @dataclass
@@ -531,8 +530,7 @@ class CompiledProblem:
             st.input_sparse_dropzeros = False
             st.tol_gap_abs, st.tol_gap_rel, st.tol_feas = 1e-9, 1e-9, 1e-9
             st.iterative_refinement_enable = False
-            if self.n + self.m >= CLARABEL_FAER_ABOVE:
-                st.direct_solve_method = "faer"
+            if self.n + self.m >= CLARABEL_LARGE_ABOVE:
                 st.static_regularization_constant = CLARABEL_LARGE_STATIC_REG
                 st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = CLARABEL_LARGE_TOL
             for k, v in self.settings.items():
@@ -550,7 +548,8 @@ class CompiledProblem:
                 mats["P"] = (self._P_par, p[self._P_par])
             if self._A_par.size:
                 mats["A"] = (self._A_par, -a[self._A_par])
-            if self.n + self.m >= CLARABEL_FAER_ABOVE and getattr(self, "_q_par", None) is not None:
+            large = self.n + self.m >= CLARABEL_LARGE_ABOVE
+            if large and getattr(self, "_q_par", None) is not None:
                 mats["q"] = (self._q_par, q[self._q_par])
                 mats["b"] = (self._b_par, b[self._b_par])
             else:
