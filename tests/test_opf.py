@@ -237,6 +237,48 @@ def test_ac_check_reports_voltages_loadings_losses_and_violations():
     assert not bad.converged and bad.mismatch > 1e-8
 
 
+def _same_check(a, b) -> None:
+    """Two ACCheck objects hold the same numbers to the last bit."""
+    import dataclasses
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert np.array_equal(x, y, equal_nan=True), f.name
+        elif isinstance(x, float) and np.isnan(x):
+            assert np.isnan(y), f.name
+        else:
+            assert x == y, (f.name, x, y)
+
+
+@pytest.mark.parametrize("name", ["case30", "case118"])
+def test_ac_check_fast_path_equals_the_general_power_flow(name, rng):
+    """ac_check's reduced power flow (cached layouts, no result arrays) gives exactly the
+    general path's numbers: connected and islanded, cold and warm, D-FACTS moved, loads
+    and export overridden, BES at work, and an unconverged check."""
+    case = load_case(name)
+    net_rows = np.flatnonzero(case.branch[:, idx.BR_STATUS] > 0)
+    dfacts = [DFactsLine(int(r) + 1) for r in net_rows[[2, 5, 9]]]
+    pd_bus = int(case.bus_numbers[np.argmax(case.bus[:, idx.PD])])
+    opf = DCOPF(case, dfacts=dfacts, bes=[BESUnit(pd_bus, 10.0, 3.0)],
+                boundary_bus=int(case.bus_numbers[-1]), solver="CLARABEL")
+    v_warm = None
+    pd0, qd0 = case.bus[:, idx.PD], case.bus[:, idx.QD]
+    for k in range(8):
+        islanded = k % 2 == 1
+        res = opf.solve(dx=rng.uniform(-0.2, 0.2, 3), bes_mw=[rng.uniform(-3, 3)],
+                        export_mw=float(rng.uniform(-5, 5)), islanded=islanded,
+                        ac_check=False)
+        scale = 1 + 0.05 * rng.standard_normal(pd0.size)
+        kw = {} if k % 3 == 0 else {"pd_mw": pd0 * scale, "qd_mvar": qd0 * scale,
+                                    "export_mw": float(rng.uniform(-5, 5))}
+        fast = ac_check(opf, res, v0=v_warm, **kw)
+        _same_check(fast, ac_check(opf, res, v0=v_warm, fast=False, **kw))
+        v_warm = fast.v if k % 4 else None
+    bad = ac_check(opf, res, max_iter=1)
+    assert not bad.converged
+    _same_check(bad, ac_check(opf, res, max_iter=1, fast=False))
+
+
 def test_voltage_limits_are_the_case_buses_own_unless_a_band_is_given():
     """Per-bus VMIN/VMAX in the AC check (a scalar band cannot hold case30's 1.05 and 1.1
     p.u. upper limits), one band on every bus with ``v_band``, which the SOCP obeys too."""
@@ -603,7 +645,8 @@ def test_reading_the_tensors_takes_memory_linear_in_their_entries():
 
 def test_case2869pegase_re_solves_end_decisively_without_a_refined_repeat():
     """QDLDL's factorisation leaves half of these re-solves 'AlmostSolved' and repeated with
-    refinement; from CLARABEL_FAER_ABOVE on, faer's solves each in one attempt."""
+    refinement at Clarabel's static regularisation 1e-8; from CLARABEL_LARGE_ABOVE on, at
+    CLARABEL_LARGE_STATIC_REG, each is solved in one attempt."""
     opf = DCOPF(matpower_case("case2869pegase"))
     assert opf.solver == "CLARABEL"
     rng = np.random.default_rng(0)
@@ -614,6 +657,38 @@ def test_case2869pegase_re_solves_end_decisively_without_a_refined_repeat():
         opf.solve(pd_mw=pd, ac_check=False)
         out = opf.compiled.solve()
         assert out.status == "optimal" and not out.refined, (out.status, out.iterations)
+
+
+def test_case2869pegase_re_solves_with_new_dfacts_set_points_and_loads_are_reliable():
+    """Issue: re-solves of the big cases with changed D-FACTS set-points and loads ended
+    'NumericalError' (case9241pegase, 3 of 10) or needed a refined repeat (case2869pegase's
+    10th of these, case9241pegase's 8 of 10) at Clarabel's static regularisation 1e-8; at
+    CLARABEL_LARGE_STATIC_REG every one is 'optimal' at the first attempt and its objective
+    is the one a fresh solver set up on the same data finds. The inputs are
+    bench_bigcases.py's (12 D-FACTS lines, loads within 5 %, seed 0)."""
+    from gridopt.opf.compiled import CLARABEL_LARGE_STATIC_REG
+    case = matpower_case("case2869pegase")
+    rows = np.linspace(1, case.n_branch, 12, dtype=int)
+    devices = [DFactsLine(int(r), -0.2, 0.2) for r in rows]
+    opf = DCOPF(case, dfacts=devices)
+    fresh = DCOPF(case, dfacts=devices)
+    assert opf.solver == "CLARABEL" and opf.compiled.n + opf.compiled.m >= 20000
+    opf.solve(ac_check=False)
+    assert opf.compiled._clarabel.get_settings().static_regularization_constant \
+        == CLARABEL_LARGE_STATIC_REG
+    rng = np.random.default_rng(0)
+    pd0 = opf.pd0 * opf.base
+    for k in range(10):
+        dx = rng.uniform(-0.2, 0.2, len(devices))
+        pd = pd0 * rng.uniform(0.95, 1.05, pd0.size)
+        res = opf.solve(dx=dx, pd_mw=pd, ac_check=False)
+        out = opf.compiled.last_outcome
+        assert out.status == "optimal" and not out.refined, (k, out.status, out.iterations)
+        if k % 3 == 0:                  # a solver set up afresh on these data
+            fresh.compiled.reset_solver()
+            ref = fresh.solve(dx=dx, pd_mw=pd, ac_check=False)
+            # (the dispatch itself is not unique: linear costs leave a face of optima)
+            assert res.total_cost == pytest.approx(ref.total_cost, rel=1e-9)
 
 
 def test_a_bes_setpoint_beyond_the_power_limit_is_refused_not_solved():
