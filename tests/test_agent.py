@@ -10,9 +10,12 @@ import torch
 from fedrl.agent.networks import (
     ActionMap,
     ActorCritic,
+    BoxPolicy,
+    deterministic_action,
     encoder_vector,
     from_env_action,
     load_encoder_vector,
+    sample_action,
     to_env_action,
 )
 from fedrl.agent.normalizer import RunningMeanStd
@@ -163,3 +166,63 @@ def test_loading_an_encoder_vector_copies_it():
             p.add_(1.0)                             # training moves the parameters ...
     assert np.array_equal(v, keep)                  # ... never the array they came from
     assert np.allclose(encoder_vector(m), keep + 1.0)
+
+
+def test_the_beta_amplitude_head_log_prob_entropy_and_draws_are_the_beta_law():
+    from scipy import stats
+    torch.manual_seed(0)
+    # action: [amplitude (Beta), BES, alpha_iso]; the amplitude starts at mode 0.9 with
+    # log_std -1 (kappa0 = e^2 - 3)
+    m = ActorCritic(4, 3, hidden=(8,), embed=8, head_hidden=8,
+                    log_std_init=np.array([-1.0, -0.5, -0.5]),
+                    mean_init=np.array([0.8, 0.0, -1.0]), beta=slice(0, 1))
+    assert torch.exp(m.actor.log_conc).item() == pytest.approx(np.exp(2.0) - 3.0, rel=1e-5)
+    obs = torch.randn(6, 4)
+    with torch.no_grad():
+        dist = m.actor(m.encoder(obs))
+    assert isinstance(dist, BoxPolicy)
+    # the deployed action: the Beta's mode (here about 0.9, i.e. 0.8 normalised), the mean
+    # of the Gaussian entries
+    det = deterministic_action(dist)
+    assert det[:, 0].numpy() == pytest.approx(0.8, abs=0.02)
+    assert det[:, 1:].numpy() == pytest.approx(dist.normal.mean[:, 1:].numpy())
+    a = torch.tensor([[0.5, 0.3, -0.9]] * 6)
+    lp = dist.log_prob(a)
+    k = torch.exp(m.actor.log_conc)
+    mode = torch.sigmoid(m.actor.net(m.encoder(obs))[:, 0]).detach()
+    ref = torch.distributions.Beta(1 + mode * k, 1 + (1 - mode) * k)
+    want0 = ref.log_prob(torch.tensor(0.75)) - np.log(2.0)     # u = 0.5 is x = 0.75
+    assert lp[:, 0].detach().numpy() == pytest.approx(want0.detach().numpy(), rel=1e-5)
+    want_rest = torch.distributions.Normal(dist.normal.mean, dist.normal.stddev).log_prob(a)
+    assert lp[:, 1:].numpy() == pytest.approx(want_rest[:, 1:].numpy(), rel=1e-6)
+    ent = dist.entropy()
+    assert ent[:, 0].detach().numpy() == pytest.approx((ref.entropy() + np.log(2.0)).detach()
+                                                       .numpy(), rel=1e-5)
+    # draws: inside the box, the Beta law (one standard normal number per entry)
+    g = torch.Generator().manual_seed(1)
+    draws = np.stack([sample_action(dist, torch.randn(6, 3, generator=g)).numpy()
+                      for _ in range(2000)])
+    assert draws[..., 0].min() > -1.0 and draws[..., 0].max() < 1.0
+    x = (draws[:, 0, 0] + 1.0) / 2.0
+    ks = stats.kstest(x, stats.beta(float(ref.concentration1[0].detach()),
+                                    float(ref.concentration0[0].detach())).cdf)
+    assert ks.pvalue > 1e-3
+    # a sample at the very bound keeps a finite log-probability
+    assert torch.isfinite(dist.log_prob(torch.tensor([[1.0, 0.0, 0.0]] * 6))).all()
+    # act() through the same code paths, gradients reach the concentration and the logit
+    act, logp, _ = m.act(obs, torch.Generator().manual_seed(2))
+    assert act.shape == (6, 3) and torch.isfinite(logp).all()
+    lp2, e2, _ = m.evaluate(obs, act)
+    (lp2.sum() + e2.sum()).backward()
+    assert m.actor.log_conc.grad is not None and m.actor.log_conc.grad.abs().sum() > 0
+
+
+def test_without_a_beta_slice_the_head_is_the_plain_gaussian():
+    torch.manual_seed(0)
+    m = ActorCritic(4, 2, hidden=(8,), embed=8, head_hidden=8)
+    assert "actor.log_conc" not in m.state_dict()
+    dist = m.actor(m.encoder(torch.randn(3, 4)))
+    assert isinstance(dist, torch.distributions.Normal)
+    noise = torch.randn(3, 2)
+    assert torch.equal(sample_action(dist, noise), dist.mean + dist.stddev * noise)
+    assert torch.equal(deterministic_action(dist), dist.mean)

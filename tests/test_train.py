@@ -161,6 +161,26 @@ def test_config_validation_names_the_field():
     cfg = TrainConfig(rounds=7)
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
     assert TrainConfig(envs=2).key() == TrainConfig().key() != cfg.key()
+    with pytest.raises(ConfigError, match="mtd_dist"):
+        TrainConfig(mtd_dist="tanh")
+    with pytest.raises(ConfigError, match="amplitude"):
+        TrainConfig(mtd_dist="beta", mtd_action="setpoint")
+    # the Beta amplitude is a new key; the default keeps the keys of the runs before it
+    assert TrainConfig(mtd_dist="beta").key() != TrainConfig().key() == "a10770d6e245f8b8"
+
+
+def test_a_beta_amplitude_run_trains_and_its_deployed_amplitude_is_the_mode(calibration30):
+    from fedrl.train.evaluate import TrainedPolicy, evaluate
+    tr = _trainer(calibration30, rounds=1, mtd_dist="beta", mtd_init=0.9)
+    assert all("actor.log_conc" in c.model.state_dict() for c in tr.clients)
+    tr.train()
+    state = tr.final_state()
+    pol = TrainedPolicy.from_final(state)
+    assert all(mm.actor.beta is not None for mm in pol.models)
+    ev = evaluate(state, episodes=1, baselines=(), trained=("trained", "trained_sampled"))
+    for name in ("trained", "trained_sampled"):
+        assert 0.0 < ev["policies"][name]["mtd_effort"] <= 1.0
+    tr.close()
 
 
 # ---------------------------------------------------------------------------- the CLI

@@ -25,8 +25,11 @@ import math
 
 import numpy as np
 import torch
+from scipy.special import betaincinv, ndtr
 from torch import nn
-from torch.distributions import Normal
+from torch.distributions import Beta, Normal
+
+BETA_EPS = 1e-5          # a Beta amplitude is kept in [eps, 1 - eps]: finite log-probabilities
 
 
 def layer(n_in: int, n_out: int, gain: float = math.sqrt(2.0)) -> nn.Linear:
@@ -56,23 +59,114 @@ class ActorHead(nn.Module):
     """Private Gaussian policy head: ``mu = W2 tanh(W1 h) + b``, state-independent ``log_std``.
 
     ``mean_init`` sets the output bias ``b``: the policy starts near that (normalised) action.
+
+    ``beta`` (a slice of the action vector, the MTD amplitudes) makes those entries Beta
+    distributed instead (:class:`BoxPolicy`): the output there is the logit of the mode ``m``
+    (``mean_init`` is then the normalised mode ``2 m - 1``), with a state-independent
+    concentration ``kappa = exp(log_conc)``, ``alpha = 1 + m kappa``, ``beta = 1 + (1 - m)
+    kappa``. ``log_std_init`` of those entries sets ``kappa``'s start so that the amplitude's
+    spread matches the Gaussian's where it can: at ``m = 1/2`` the Beta's standard deviation in
+    normalised units is ``1 / sqrt(3 + kappa)``, so ``kappa0 = max(1, exp(-2 log_std) - 3)``
+    (``log_std_dfacts = 0``: ``kappa0 = 1``, almost uniform). Their ``log_std`` entries are
+    then unused.
     """
 
     def __init__(self, embed: int, act_dim: int, hidden: int = 64,
                  log_std_init: float | np.ndarray = -0.5,
-                 mean_init: np.ndarray | None = None):
+                 mean_init: np.ndarray | None = None, beta: slice | None = None):
         super().__init__()
         out = layer(hidden, act_dim, 0.01)
-        if mean_init is not None:
-            with torch.no_grad():
-                out.bias.copy_(torch.as_tensor(np.asarray(mean_init, np.float32)))
-        self.net = nn.Sequential(layer(embed, hidden), nn.Tanh(), out)
         init = np.broadcast_to(np.asarray(log_std_init, np.float32), (act_dim,)).copy()
+        self.beta = None if beta is None or beta.stop <= beta.start else beta
+        bias = None if mean_init is None else np.asarray(mean_init, np.float32).copy()
+        if self.beta is not None:
+            n = self.beta.stop - self.beta.start
+            if bias is None:
+                bias = np.zeros(act_dim, np.float32)
+            mode = np.clip((bias[self.beta] + 1.0) / 2.0, 1e-3, 1.0 - 1e-3)
+            bias[self.beta] = np.log(mode / (1.0 - mode))
+            kappa = np.maximum(1.0, np.exp(-2.0 * init[self.beta].astype(float)) - 3.0)
+            self.log_conc = nn.Parameter(torch.as_tensor(np.log(kappa).astype(np.float32)
+                                                         .reshape(n)))
+        if bias is not None:
+            with torch.no_grad():
+                out.bias.copy_(torch.as_tensor(bias))
+        self.net = nn.Sequential(layer(embed, hidden), nn.Tanh(), out)
         self.log_std = nn.Parameter(torch.as_tensor(init))
 
-    def forward(self, h: torch.Tensor) -> Normal:
+    def forward(self, h: torch.Tensor) -> Normal | BoxPolicy:
         mu = self.net(h)
-        return Normal(mu, self.log_std.exp().expand_as(mu))
+        normal = Normal(mu, self.log_std.exp().expand_as(mu))
+        if self.beta is None:
+            return normal
+        return BoxPolicy(normal, self.beta, mu[..., self.beta],
+                         self.log_conc.exp().expand_as(mu[..., self.beta]))
+
+
+class BoxPolicy:
+    """A Gaussian over the action vector with a slice of Beta entries in ``[-1, 1]``.
+
+    The Beta entries live in the same normalised units as the rest (``u = 2 x - 1``, ``x`` the
+    amplitude in ``[0, 1]``): their log-density is ``Beta.log_prob(x) - log 2`` and their
+    entropy ``Beta.entropy() + log 2`` (the change of variables). A Beta puts no mass outside
+    the box, so, unlike a clipped Gaussian, it gains no entropy from spreading past a bound:
+    to act at the bound it has to concentrate there, and its mode (the deterministic action)
+    then approaches the bound. ``logit`` is the mode's logit, ``conc`` the concentration.
+
+    The interface is the one the learner uses of a ``Normal``: ``log_prob`` and ``entropy``
+    per entry, :meth:`deterministic` (the Gaussian's mean, the Beta's mode) and
+    :meth:`from_noise`, a draw from standard normal ``noise`` (the Beta entries through the
+    normal CDF and the Beta's inverse CDF): one normal number per entry, as for the Gaussian,
+    so the random streams of a run do not depend on the head.
+    """
+
+    def __init__(self, normal: Normal, sl: slice, logit: torch.Tensor, conc: torch.Tensor):
+        self.normal, self.sl = normal, sl
+        mode = torch.sigmoid(logit)
+        self.alpha = 1.0 + mode * conc
+        self.beta_ = 1.0 + (1.0 - mode) * conc
+        self.mode = mode
+        self.beta = Beta(self.alpha, self.beta_)
+
+    def _x(self, a: torch.Tensor) -> torch.Tensor:
+        return ((a[..., self.sl] + 1.0) / 2.0).clamp(BETA_EPS, 1.0 - BETA_EPS)
+
+    def log_prob(self, a: torch.Tensor) -> torch.Tensor:
+        lp = self.normal.log_prob(a)
+        lb = self.beta.log_prob(self._x(a)) - math.log(2.0)
+        return torch.cat([lp[..., :self.sl.start], lb, lp[..., self.sl.stop:]], dim=-1)
+
+    def entropy(self) -> torch.Tensor:
+        e = self.normal.entropy()
+        eb = self.beta.entropy() + math.log(2.0)
+        return torch.cat([e[..., :self.sl.start], eb, e[..., self.sl.stop:]], dim=-1)
+
+    def deterministic(self) -> torch.Tensor:
+        u = self.normal.mean.clone()
+        u[..., self.sl] = 2.0 * self.mode.clamp(BETA_EPS, 1.0 - BETA_EPS) - 1.0
+        return u
+
+    def from_noise(self, noise: torch.Tensor) -> torch.Tensor:
+        a = (self.normal.mean + self.normal.stddev * noise).detach().clone()
+        p = ndtr(noise[..., self.sl].detach().double().numpy())
+        x = betaincinv(self.alpha.detach().double().numpy(),
+                       self.beta_.detach().double().numpy(), p)
+        x = np.clip(x, BETA_EPS, 1.0 - BETA_EPS)
+        a[..., self.sl] = torch.as_tensor(2.0 * x - 1.0, dtype=a.dtype)
+        return a
+
+
+def deterministic_action(dist: Normal | BoxPolicy) -> torch.Tensor:
+    """The deterministic (deployed) action: the Gaussian's mean, a Beta entry's mode."""
+    return dist.deterministic() if isinstance(dist, BoxPolicy) else dist.mean
+
+
+def sample_action(dist: Normal | BoxPolicy, noise: torch.Tensor) -> torch.Tensor:
+    """A draw from the policy given standard normal ``noise`` of the action's shape (for a
+    Gaussian exactly ``mean + std * noise``, as before the Beta head existed)."""
+    if isinstance(dist, BoxPolicy):
+        return dist.from_noise(noise)
+    return dist.mean + dist.stddev * noise
 
 
 class CriticHead(nn.Module):
@@ -97,10 +191,10 @@ class ActorCritic(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, *, hidden: tuple[int, ...] = (128,),
                  embed: int = 128, head_hidden: int = 64,
                  log_std_init: float | np.ndarray = -0.5, critic_inputs: int = 1,
-                 mean_init: np.ndarray | None = None):
+                 mean_init: np.ndarray | None = None, beta: slice | None = None):
         super().__init__()
         self.encoder = Encoder(obs_dim, hidden, embed)
-        self.actor = ActorHead(embed, act_dim, head_hidden, log_std_init, mean_init)
+        self.actor = ActorHead(embed, act_dim, head_hidden, log_std_init, mean_init, beta)
         self.critic = CriticHead(embed * critic_inputs, head_hidden)
         self.obs_dim, self.act_dim, self.critic_inputs = obs_dim, act_dim, critic_inputs
 
@@ -118,10 +212,11 @@ class ActorCritic(nn.Module):
         h = self.encoder(obs)
         dist = self.actor(h)
         if deterministic:
-            a = dist.mean
+            a = deterministic_action(dist)
         else:
-            noise = torch.randn(dist.mean.shape, generator=generator, dtype=dist.mean.dtype)
-            a = dist.mean + dist.stddev * noise
+            mean = dist.normal.mean if isinstance(dist, BoxPolicy) else dist.mean
+            noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+            a = sample_action(dist, noise)
         v = self.critic(h) if self.critic_inputs == 1 else self.value(obs, critic_obs)
         return a, dist.log_prob(a).sum(-1), v
 

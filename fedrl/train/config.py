@@ -22,6 +22,7 @@ from fedrl.agent.ppo import PPOConfig
 MODES = ("fl", "local", "central")
 CRITICS = ("private", "central")
 MTD_ACTIONS = ("amplitude", "setpoint")
+MTD_DISTS = ("gaussian", "beta")
 RULES = ("fedavg", "median", "trimmed_mean", "krum", "reward_weighted")
 BYZ_ATTACKS = ("scaled", "gaussian", "sign_flip", "alie", "ipm", "score_lying", "label_flip")
 PRESETS = ("ieee30", "ieee118")
@@ -57,6 +58,10 @@ class TrainConfig:
     mtd_action: str = "amplitude"     # D-FACTS: amplitude, directions drawn (or "setpoint")
     mtd_shared: bool = True           # one amplitude for all of an MG's D-FACTS devices
     mtd_init: float = 0.5             # the MTD amplitude the policy starts at (0: none)
+    # the amplitude's distribution: "gaussian" (clipped to the box, as every other action) or
+    # "beta" (fedrl.agent.networks.BoxPolicy: no mass outside [0, 1], so that the policy can
+    # act at full amplitude only by concentrating there; the deployed action is its mode)
+    mtd_dist: str = "gaussian"
     torch_threads: int = 1
     reward_window: int = 1             # R_i: the client's mean step reward over this many rounds
     env: dict = field(default_factory=dict)    # make_env overrides
@@ -85,6 +90,10 @@ class TrainConfig:
         need(self.mtd_action in MTD_ACTIONS, f"mtd_action must be amplitude or setpoint, got "
                                              f"{self.mtd_action!r}")
         need(0.0 <= self.mtd_init <= 1.0, f"mtd_init must be in [0, 1], got {self.mtd_init}")
+        need(self.mtd_dist in MTD_DISTS, f"mtd_dist must be gaussian or beta, got "
+                                         f"{self.mtd_dist!r}")
+        need(self.mtd_dist == "gaussian" or self.mtd_action == "amplitude",
+             "mtd_dist beta needs mtd_action amplitude (a Beta is over [0, 1])")
         need(self.critic in CRITICS, f"critic must be private or central, got {self.critic!r}")
         need(self.aggregator in RULES, f"aggregator must be one of {', '.join(RULES)}, got "
                                        f"{self.aggregator!r}")
@@ -162,6 +171,8 @@ class TrainConfig:
         if d["ties"] == "coupled":              # the keys of runs from before tie modes
             for k in ("ties", "tie_scale", "tie_block"):
                 d.pop(k)
+        if d["mtd_dist"] == "gaussian":         # ... and before the Beta amplitude
+            d.pop("mtd_dist")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
     def client_names(self) -> list[str]:

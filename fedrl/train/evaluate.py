@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from fedrl.agent.networks import ActionMap, ActorCritic
+from fedrl.agent.networks import ActionMap, ActorCritic, deterministic_action, sample_action
 from fedrl.agent.normalizer import RunningMeanStd
 from fedrl.env.policies import make_policy, run_episodes, summarize
 from fedrl.train.config import TrainConfig
@@ -58,7 +58,8 @@ class TrainedPolicy:
             amap = ActionMap(lo, hi, slice(*sl) if cfg.mtd_action == "amplitude" else None,
                              shared=cfg.mtd_shared)
             m = ActorCritic(state["obs_dim"], amap.size, hidden=cfg.hidden, embed=cfg.embed,
-                            head_hidden=cfg.head_hidden, critic_inputs=crit)
+                            head_hidden=cfg.head_hidden, critic_inputs=crit,
+                            beta=amap.mtd if cfg.mtd_dist == "beta" else None)
             m.load_state_dict(ms)
             m.eval()
             rms = RunningMeanStd((state["obs_dim"],))
@@ -78,9 +79,11 @@ class TrainedPolicy:
                     continue
                 x = torch.as_tensor(rms.normalize(obs[a]))[None, :]
                 dist = m.actor(m.encoder(x))
-                u = dist.mean[0]
-                if not self.deterministic:
-                    u = u + dist.stddev[0] * torch.randn(u.shape, generator=self.generator)
+                if self.deterministic:
+                    u = deterministic_action(dist)[0]
+                else:
+                    u = sample_action(dist, torch.randn((1, amap.size),
+                                                        generator=self.generator))[0]
                 out[a] = amap.to_env(u.numpy(), self.coins)
         return out
 

@@ -45,6 +45,7 @@ from fedrl.agent.networks import (
     Encoder,
     encoder_vector,
     load_encoder_vector,
+    sample_action,
 )
 from fedrl.agent.normalizer import RunningMeanStd
 from fedrl.agent.ppo import RolloutBuffer, make_optimizer, ppo_update
@@ -221,7 +222,8 @@ class Trainer:
                 log_std[amap.mtd or self.dfacts_slices[p]] = cfg.log_std_dfacts
                 m = ActorCritic(self.obs_dim, amap.size, hidden=cfg.hidden, embed=cfg.embed,
                                 head_hidden=cfg.head_hidden, log_std_init=log_std,
-                                critic_inputs=crit, mean_init=null)
+                                critic_inputs=crit, mean_init=null,
+                                beta=amap.mtd if cfg.mtd_dist == "beta" else None)
             if cfg.mode == "central":
                 if shared is None:
                     shared = m.encoder
@@ -323,7 +325,7 @@ class Trainer:
                 xt = torch.as_tensor(x[j])[None]
                 h = c.model.encoder(xt)
                 dist = c.model.actor(h)
-                a = dist.mean + dist.stddev * torch.randn(c.act_dim, generator=g)
+                a = sample_action(dist, torch.randn(c.act_dim, generator=g))
                 logps.append(float(dist.log_prob(a).sum(-1)[0]))
                 v = c.model.critic(h) if cobs is None else \
                     c.model.value(xt, torch.as_tensor(cobs[j])[None])
