@@ -37,7 +37,7 @@ import copy
 
 import _pin  # noqa: F401  (thread variables before numpy)
 import numpy as np
-from _common import case_for, quiet, to_ppc, write
+from _common import case_for, pp_set_loads, quiet, to_ppc, write
 from harness import Contender, clean, interleave, machine, summary
 
 from gridopt import DCOPF, SOCPOPF, DFactsLine
@@ -131,12 +131,7 @@ def pandapower_net(p: Problem):
 
 
 def _pp_apply(net, rows, lines, xline0, x) -> None:
-    load, sgen = rows
-    net.load["p_mw"] = x["pd"][load]
-    net.load["q_mvar"] = x["qd"][load]
-    if len(sgen):
-        net.sgen["p_mw"] = -x["pd"][sgen]
-        net.sgen["q_mvar"] = -x["qd"][sgen]
+    pp_set_loads(net, rows, x)
     net.line.loc[lines, "x_ohm_per_km"] = xline0 * (1 + x["dx"])
 
 

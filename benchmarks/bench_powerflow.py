@@ -36,7 +36,7 @@ import copy
 
 import _pin  # noqa: F401  (thread variables before numpy)
 import numpy as np
-from _common import case_for, quiet, to_ppc, write
+from _common import case_for, pp_set_loads, quiet, to_ppc, write
 from harness import Contender, clean, interleave, machine, summary
 
 from gridopt import ACPowerFlow, Network
@@ -162,15 +162,6 @@ def _pp_rows(net):
     return (net.bus.index.get_indexer(net.load.bus), net.bus.index.get_indexer(net.sgen.bus))
 
 
-def _pp_loads(net, rows, x) -> None:
-    load, sgen = rows
-    net.load["p_mw"] = x["pd"][load]
-    net.load["q_mvar"] = x["qd"][load]
-    if len(sgen):
-        net.sgen["p_mw"] = -x["pd"][sgen]
-        net.sgen["q_mvar"] = -x["qd"][sgen]
-
-
 def _pp_answer(net):
     if not net.converged:
         return None
@@ -187,7 +178,7 @@ def pandapower_warm(p: Problem, recycle: bool = False) -> Contender:
         opts["recycle"] = {"bus_pq": True, "gen": False, "trafo": False}
 
     def run(x):
-        _pp_loads(net, rows, x)
+        pp_set_loads(net, rows, x)
         pp.runpp(net, **opts)
         return _pp_answer(net)
 
@@ -209,7 +200,7 @@ def pandapower_cold(p: Problem) -> Contender:
         for key in ("_ppc", "_pd2ppc_lookups", "_isolated_buses"):
             if key in net:
                 net[key] = None
-        _pp_loads(net, rows, x)
+        pp_set_loads(net, rows, x)
         _pp_start(net, p)
         return net
 

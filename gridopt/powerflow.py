@@ -231,6 +231,18 @@ class ACPowerFlow:
             self._nr[key] = NewtonRaphson(self.net, types)
         return self._nr[key]
 
+    def _with_reference(self, on: np.ndarray, ref_gen: int | None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """Bus types and generator status with generator ``ref_gen`` (if given) as the
+        reference: the case's REF bus becomes PV and ``ref_gen``'s bus REF, and it is on.
+        ``on`` is modified in place."""
+        types = self.net.types.copy()
+        if ref_gen is not None:
+            types[types == idx.REF] = idx.PV
+            types[self.net.gen_bus[ref_gen]] = idx.REF
+            on[ref_gen] = True
+        return types, on
+
     def _bus_types(self, types: np.ndarray, on: np.ndarray) -> BusTypes:
         key = (types.tobytes(), on.tobytes())
         if key not in self._types:
@@ -258,12 +270,7 @@ class ACPowerFlow:
         if lay is not None:
             return lay
         net = self.net
-        on = gen_on.copy()
-        types = net.types.copy()
-        if ref_gen is not None:
-            types[types == idx.REF] = idx.PV
-            types[net.gen_bus[ref_gen]] = idx.REF
-            on[ref_gen] = True
+        types, on = self._with_reference(gen_on.copy(), ref_gen)
         bt = self._bus_types(types, on)
         at = self._at_pv_ref(bt)
         ctrl = np.flatnonzero(on & at)
@@ -357,11 +364,7 @@ class ACPowerFlow:
         qd = np.array(qd, float)
         on = np.ones(net.n_gen, bool) if gen_on is None else np.asarray(gen_on, bool).copy()
         ybus, yf, yt = self._admittance(x)
-        types = net.types.copy()
-        if ref_gen is not None:
-            types[types == idx.REF] = idx.PV
-            types[net.gen_bus[ref_gen]] = idx.REF
-            on[ref_gen] = True
+        types, on = self._with_reference(on, ref_gen)
         bt0 = self._bus_types(types, on)
         ref0 = int(bt0.ref[0])
         # generator set-points apply at voltage-controlled buses only (MATPOWER 8)
