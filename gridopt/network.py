@@ -214,14 +214,10 @@ class Network:
                                            np.ones(2 * nl), (nl, nb), 2 * nl)
 
     # ------------------------------------------------------------------ matrices
-    def branch_admittances(self, x: np.ndarray | None = None,
-                           which: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
-        """Per-branch ``(Yff, Yft, Ytf, Ytt)`` of the pi model for reactances ``x`` (p.u.);
-        with ``which`` (branch positions) only those branches', ``x`` still of every branch."""
+    def branch_admittances(self, x: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """Per-branch ``(Yff, Yft, Ytf, Ytt)`` of the pi model for reactances ``x`` (p.u.)."""
         x = self.x0 if x is None else x
         r, b, tap = self.r, self.b_charging, self.tap
-        if which is not None:
-            r, b, tap, x = r[which], b[which], tap[which], np.asarray(x)[which]
         ys = 1.0 / (r + 1j * x)
         ytt = ys + 0.5j * b
         yff = ytt / (tap * np.conj(tap))
@@ -351,24 +347,12 @@ class Admittances:
                        self.ybus.data, self._mark, int(self.PARTIAL_FRACTION * nl))
             if n <= self.PARTIAL_FRACTION * nl:
                 return n > 0
-        changed = np.flatnonzero(x != self.x)
-        if changed.size == 0:
+        # many branches changed (or no numba): everything refilled at once
+        if not np.any(x != self.x):
             return False
-        if changed.size > self.PARTIAL_FRACTION * nl:
-            yff, yft, ytf, ytt = net.branch_admittances(x)
-            self.yff[:], self.yft[:], self.ytf[:], self.ytt[:] = yff, yft, ytf, ytt
-            self._values[:4 * nl] = np.concatenate([yff, yft, ytf, ytt])
-            net.admittance(x, out=(self.ybus, self.yf, self.yt))
-        else:
-            parts = net.branch_admittances(x, changed)
-            for k, (arr, new) in enumerate(zip((self.yff, self.yft, self.ytf, self.ytt), parts)):
-                arr[changed] = new
-                self._values[k * nl + changed] = new
-            pf, pt = net._branch_positions_yf
-            self.yf.data[pf[changed]] = parts[0]
-            self.yf.data[pt[changed]] = parts[1]
-            self.yt.data[pf[changed]] = parts[2]
-            self.yt.data[pt[changed]] = parts[3]
-            net._ybus_refill.refill(self.ybus.data, self._values, changed)
+        yff, yft, ytf, ytt = net.branch_admittances(x)
+        self.yff[:], self.yft[:], self.ytf[:], self.ytt[:] = yff, yft, ytf, ytt
+        self._values[:4 * nl] = np.concatenate([yff, yft, ytf, ytt])
+        net.admittance(x, out=(self.ybus, self.yf, self.yt))
         self.x[:] = x
         return True

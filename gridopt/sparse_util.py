@@ -60,57 +60,14 @@ class FixedPattern:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
 
 
-def _rows_matvec_numpy(indptr: np.ndarray, indices: np.ndarray, coef: np.ndarray,
-                       rows: np.ndarray, values: np.ndarray, out: np.ndarray) -> None:
-    """``out[r] = sum_k coef[k] * values[indices[k]]`` over row ``r``'s entries, for ``rows``
-    (numpy; the order of the sum may differ from a CSR mat-vec's in the last bit)."""
-    starts, stops = indptr[rows], indptr[rows + 1]
-    lens = stops - starts
-    if lens.sum() == 0:
-        out[rows] = 0.0
-        return
-    k = np.repeat(starts - np.r_[0, np.cumsum(lens)[:-1]], lens) + np.arange(lens.sum())
-    seg = np.repeat(np.arange(rows.size), lens)
-    terms = coef[k] * values[indices[k]]
-    acc = np.zeros(rows.size, dtype=terms.dtype)
-    np.add.at(acc, seg, terms)
-    out[rows] = acc
-
-
-_ROWS_KERNEL = None
-
-
-def _rows_kernel():
-    """The compiled row mat-vec (numba), or the numpy one without numba. The compiled loop
-    sums each row's entries in their stored order from 0, as scipy's CSR mat-vec does, so a
-    refilled entry equals the full product's to the last bit."""
-    global _ROWS_KERNEL
-    if _ROWS_KERNEL is None:
-        try:
-            import numba
-        except ImportError:                      # pragma: no cover - numba is a dependency
-            _ROWS_KERNEL = _rows_matvec_numpy
-            return _ROWS_KERNEL
-
-        @numba.njit(cache=True, nogil=True)
-        def rows_matvec(indptr, indices, coef, rows, values, out):  # pragma: no cover - jitted
-            for i in range(rows.size):
-                r = rows[i]
-                acc = 0.0          # unified with the values' type (complex: 0j)
-                for p in range(indptr[r], indptr[r + 1]):
-                    acc += coef[p] * values[indices[p]]
-                out[r] = acc
-        _ROWS_KERNEL = rows_matvec
-    return _ROWS_KERNEL
-
-
 class PartialRefill:
-    """Refill a :class:`FixedPattern`'s value array where only some of its values changed.
+    """Where a :class:`FixedPattern`'s value array moves when only some values change: the
+    layout :func:`branch_refill_kernel` reads.
 
     ``groups[g]`` lists the value indices that change together (a branch's four admittances,
-    say); :meth:`refill` recomputes only the data positions one of the changed groups reaches,
-    each from its whole row of the pattern's map, so that it equals :meth:`FixedPattern.data`
-    there (the other positions did not move).
+    say); the data positions group ``g`` reaches are ``_g_pos[_g_ptr[g]:_g_ptr[g + 1]]``, and
+    each is recomputed from its whole row of the pattern's map (``indptr``, ``indices``,
+    ``coef``), so that it equals :meth:`FixedPattern.data` there.
     """
 
     def __init__(self, pattern: FixedPattern, groups: list[np.ndarray] | np.ndarray) -> None:
@@ -128,22 +85,6 @@ class PartialRefill:
             reach.append(np.unique(pos).astype(np.int64))
         self._g_ptr = np.r_[0, np.cumsum([r.size for r in reach])].astype(np.int64)
         self._g_pos = np.concatenate(reach) if reach else np.zeros(0, np.int64)
-        self.n_groups = len(groups)
-
-    def positions(self, changed: np.ndarray) -> np.ndarray:
-        """Sorted data positions reached by the ``changed`` groups."""
-        if changed.size == 1:
-            c = int(changed[0])
-            return self._g_pos[self._g_ptr[c]:self._g_ptr[c + 1]]
-        parts = [self._g_pos[self._g_ptr[c]:self._g_ptr[c + 1]] for c in changed]
-        return np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
-
-    def refill(self, data: np.ndarray, values: np.ndarray, changed: np.ndarray) -> None:
-        """Recompute ``data`` (the pattern's value array for the old values) in place for
-        ``values``, of which only the groups ``changed`` differ from the old ones."""
-        rows = self.positions(np.asarray(changed, np.int64))
-        if rows.size:
-            _rows_kernel()(self.indptr, self.indices, self.coef, rows, values, data)
 
 
 _BRANCH_KERNEL = None
