@@ -165,8 +165,10 @@ def test_config_validation_names_the_field():
         TrainConfig(mtd_dist="tanh")
     with pytest.raises(ConfigError, match="amplitude"):
         TrainConfig(mtd_dist="beta", mtd_action="setpoint")
-    # the Beta amplitude is a new key; the default keeps the keys of the runs before it
-    assert TrainConfig(mtd_dist="beta").key() != TrainConfig().key() == "a10770d6e245f8b8"
+    # the Beta amplitude is a new key; a Gaussian one keeps the keys of the runs before it
+    # (the defaults until the amplitude started at the bound)
+    assert TrainConfig(mtd_dist="beta").key() != TrainConfig().key()
+    assert TrainConfig(mtd_init=0.5, log_std_dfacts=0.0).key() == "a10770d6e245f8b8"
 
 
 def test_a_beta_amplitude_run_trains_and_its_deployed_amplitude_is_the_mode(calibration30):

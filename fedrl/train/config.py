@@ -4,8 +4,9 @@ Paper (Algorithm 1, Experimental Setup): R = 100 rounds, K = 48 steps, minibatch
 epochs, actor lr 3e-4, critic lr 1e-3, gamma 0.99, GAE lambda 0.95, clip 0.2, entropy 0.01,
 value 0.5, max grad norm 0.5, trim ratio beta = 0.25, sigma_DP = 0.01. Ours where it is silent
 (each measured or standard, see the README): ``episodes`` (E_ep) = 6 per round, an encoder of
-one hidden layer of 128 and a 128 embedding, heads of 64, initial log-std -0.5 (0 for the
-MTD amplitude, one per MG, which starts at half the devices' range: see the README), Adam eps
+one hidden layer of 128 and a 128 embedding, heads of 64, initial log-std -0.5 (-1 for the
+MTD amplitude, one per MG, which starts at the devices' full range: full amplitude is the
+measured optimum and a policy started at half of it climbs there too slowly, see the README), Adam eps
 1e-5, orthogonal init, per-minibatch advantage normalisation, value clipping, a running observation
 normaliser private to each MG.
 """
@@ -54,10 +55,10 @@ class TrainConfig:
     embed: int = 128
     head_hidden: int = 64
     log_std_init: float = -0.5        # every action's initial log-std (normalised units) ...
-    log_std_dfacts: float = 0.0       # ... but the MTD amplitude's, which starts wider
+    log_std_dfacts: float = -1.0      # ... but the MTD amplitude's, which starts narrower
     mtd_action: str = "amplitude"     # D-FACTS: amplitude, directions drawn (or "setpoint")
     mtd_shared: bool = True           # one amplitude for all of an MG's D-FACTS devices
-    mtd_init: float = 0.5             # the MTD amplitude the policy starts at (0: none)
+    mtd_init: float = 1.0             # the MTD amplitude the policy starts at (0: none)
     # the amplitude's distribution: "gaussian" (clipped to the box, as every other action) or
     # "beta" (fedrl.agent.networks.BoxPolicy: no mass outside [0, 1], so that the policy can
     # act at full amplitude only by concentrating there; the deployed action is its mode)
