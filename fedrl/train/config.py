@@ -6,9 +6,9 @@ value 0.5, max grad norm 0.5, trim ratio beta = 0.25, sigma_DP = 0.01. Ours wher
 (each measured or standard, see the README): ``episodes`` (E_ep) = 6 per round, an encoder of
 one hidden layer of 128 and a 128 embedding, heads of 64, initial log-std -0.5 (-1 for the
 MTD amplitude, one per MG, which starts at the devices' full range: full amplitude is the
-measured optimum and a policy started at half of it climbs there too slowly, see the README), Adam eps
-1e-5, orthogonal init, per-minibatch advantage normalisation, value clipping, a running observation
-normaliser private to each MG.
+measured optimum and a policy started at half of it climbs there too slowly, see the README),
+Adam eps 1e-5, orthogonal init, per-minibatch advantage normalisation, value clipping, a
+running observation normaliser private to each MG.
 """
 
 from __future__ import annotations
