@@ -3,6 +3,7 @@ defaults, at several seeds, each evaluated against the baselines on held-out epi
 
     python benchmarks/bench_train.py --json benchmarks/results/bench_train.json
            [--seeds 3] [--rounds 100] [--eval-episodes 10] [--speed-118 1] [--root DIR]
+    python benchmarks/bench_train.py --speed-only --json benchmarks/results/bench_train.json
 
 With ``--root`` the ieee30 runs come from a study store (``brfed study --root DIR``): the
 same configuration trained once serves both, and the timings are those stored per round.
@@ -30,6 +31,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -96,6 +98,38 @@ def one_run(preset: str, seed: int, rounds: int, eval_episodes: int) -> dict:
                     "timing_source": "this process"})
 
 
+def speed_run(preset: str, seed: int, rounds: int) -> dict:
+    """Train ``rounds`` rounds of the default configuration and time them, nothing else: the
+    speed figure, measured apart from the learning runs so that it can be taken on a quiet
+    machine (the load average before and after is written beside it)."""
+    from fedrl.cli.train import auto_envs
+    from fedrl.env import make_env
+    from fedrl.train.config import TrainConfig
+    from fedrl.train.loop import Trainer
+
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    env = make_env(preset, seed=seed)
+    env.reset(seed=seed)
+    calib_s = time.perf_counter() - t0
+    cfg = TrainConfig(preset=preset, seed=seed, rounds=rounds,
+                      envs=auto_envs(TrainConfig().episodes))
+    tr = Trainer(cfg, None, calibration=env.calibration_state())
+    t1, c1 = time.perf_counter(), time.process_time()
+    rows = [tr.run_round(r) for r in range(rounds)]
+    train_s, main_cpu_s = time.perf_counter() - t1, time.process_time() - c1
+    tr.close()
+    print(f"  {preset} seed {seed}: {rounds} rounds in {train_s:.0f} s", flush=True)
+    return {"preset": preset, "seed": seed, "rounds": rounds, "envs": cfg.envs,
+            "calibration_s": calib_s, "train_s": train_s,
+            "main_process_cpu_s": main_cpu_s,
+            "env_s": float(sum(r["env_s"] for r in rows)),
+            "learn_s": float(sum(r["learn_s"] for r in rows)),
+            "round_s_median": float(np.median([r["wall_s"] for r in rows])),
+            "env_steps_per_s_median": float(np.median([r["env_steps_per_s"] for r in rows])),
+            "loadavg_before": list(load0), "loadavg_after": list(os.getloadavg())}
+
+
 def _record(preset: str, seed: int, cfg, rows: list[dict], ev: dict, timing: dict) -> dict:
     curve = [r["mean_reward"] for r in rows]
     first, last = np.array(curve[:10]), np.array(curve[-10:])
@@ -159,7 +193,19 @@ def main() -> None:
                     help="ieee118 runs (timing and evaluation; 0 skips)")
     ap.add_argument("--root", help="take (or train) the ieee30 runs from this study store "
                     "(brfed study --root): finished runs are reused, not trained again")
+    ap.add_argument("--speed-only", action="store_true",
+                    help="only time training (ieee30, and ieee118 with --speed-118), no "
+                    "evaluation, and add it to the --json file's 'speed' as 'quiet_runs': "
+                    "run it on an otherwise idle machine")
     args = ap.parse_args()
+    if args.speed_only:
+        quiet_runs = [speed_run("ieee30", 0, args.rounds)]
+        quiet_runs += [speed_run("ieee118", s, args.rounds) for s in range(args.speed_118)]
+        out = json.loads(Path(args.json).read_text()) if args.json and \
+            Path(args.json).exists() else {"benchmark": "train", "machine": machine()}
+        out.setdefault("speed", {})["quiet_runs"] = quiet_runs
+        write(args.json, out)
+        return
     runs = []
     for seed in range(args.seeds):
         print(f"ieee30 seed {seed} ...", flush=True)
