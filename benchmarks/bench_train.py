@@ -183,6 +183,30 @@ def checks(summary: dict, runs: list[dict]) -> dict:
     return {"learning_curve_rises": rise, "beats_baselines": beats}
 
 
+def plot(out: dict, path: Path) -> str:
+    """The learning curve (training episodes of the sampled policy, mean and std over seeds)
+    beside every policy's held-out evaluation, per episode (48 steps)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    res = out["ieee30"]
+    m, s = np.array(res["curve_mean"]), np.array(res["curve_std"])
+    x = np.arange(m.size)
+    fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
+    ax.plot(x, m, color="C0", label="trained: training episodes (mean over seeds)")
+    ax.fill_between(x, m - s, m + s, color="C0", alpha=0.3)
+    for i, b in enumerate(("trained", "max_mtd", "random", "eta_rule", "zero")):
+        y = res["summary"][b]["mean_reward"]["mean"] * 48
+        ax.axhline(y, ls="-" if b == "trained" else "--", lw=1.0, color=f"C{i + 1}",
+                   label=f"{b}: held-out evaluation ({y:.1f})")
+    ax.set_xlabel("round")
+    ax.set_ylabel("mean episodic reward")
+    ax.set_title(f"ieee30, {out['seeds']} seeds, R = {out['rounds']}")
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    return str(path)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", help="write the results to this file (curves beside it)")
@@ -197,7 +221,13 @@ def main() -> None:
                     help="only time training (ieee30, and ieee118 with --speed-118), no "
                     "evaluation, and add it to the --json file's 'speed' as 'quiet_runs': "
                     "run it on an otherwise idle machine")
+    ap.add_argument("--plot-only", action="store_true",
+                    help="redraw the --json file's figure from its numbers, train nothing")
     args = ap.parse_args()
+    if args.plot_only:
+        out = json.loads(Path(args.json).read_text())
+        plot(out, Path(args.json).with_suffix(".png"))
+        return
     if args.speed_only:
         quiet_runs = [speed_run("ieee30", 0, args.rounds)]
         quiet_runs += [speed_run("ieee118", s, args.rounds) for s in range(args.speed_118)]
@@ -229,21 +259,7 @@ def main() -> None:
         speed["target_ieee118_s"] = 900
     out["speed"] = speed
     if args.json:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        fig, ax = plt.subplots(figsize=(8, 4), constrained_layout=True)
-        x = np.arange(curves.shape[1])
-        m, s = curves.mean(axis=0), curves.std(axis=0)
-        ax.plot(x, m, label="trained (mean over seeds)")
-        ax.fill_between(x, m - s, m + s, alpha=0.3)
-        for b in ("zero", "max_mtd", "eta_rule", "random"):
-            ax.axhline(summary[b]["mean_reward"]["mean"] * 48, ls="--", lw=0.8, label=b)
-        ax.set_xlabel("round")
-        ax.set_ylabel("mean episodic reward")
-        ax.legend(fontsize=8)
-        fig.savefig(Path(args.json).with_suffix(".png"), dpi=110)
-        out["plot"] = str(Path(args.json).with_suffix(".png"))
+        out["plot"] = plot(out, Path(args.json).with_suffix(".png"))
     write(args.json, out)
 
 
