@@ -33,6 +33,7 @@ from detection.meter import Meter
 from gridopt import idx
 from gridopt.fastlu import AVAILABLE as FAST_LU
 from gridopt.fastlu import FixedPatternLU
+from gridopt.sparse_util import matvec
 
 
 @dataclass
@@ -251,8 +252,8 @@ class DCStateEstimator:
         if self.K is not None:
             state = self.K @ zc
         else:
-            state = self._gain_solve(self._HsT @ (self.w2 * zc))
-        r = zc - self.Hs @ state
+            state = self._gain_solve(matvec(self._HsT, self.w2 * zc))
+        r = zc - matvec(self.Hs, state)
         theta = np.full(self.meter.net.n_bus, self.va_ref)
         theta[self.meter.model.nonref] = state
         return Estimate(state=state, residual=r, J=float(np.sum((r * self.w) ** 2)),
@@ -263,8 +264,8 @@ class DCStateEstimator:
         noise-free residual, the non-centrality of ``J`` under the attack (exact: the
         estimator is linear)."""
         c = np.asarray(c, float)
-        state = self._gain_solve(self._HsT @ (self.w2 * c))
-        r = (c - self.Hs @ state) * self.w
+        state = self._gain_solve(matvec(self._HsT, self.w2 * c))
+        r = (c - matvec(self.Hs, state)) * self.w
         return float(r @ r)
 
     def omega_diag(self) -> np.ndarray:

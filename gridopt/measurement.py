@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from gridopt.network import Admittances, Network
-from gridopt.sparse_util import FixedPattern
+from gridopt.sparse_util import FixedPattern, matvec
 
 CHANNEL_KINDS = ("p_inj", "q_inj", "p_from", "q_from", "p_to", "q_to", "vm")
 
@@ -169,7 +169,7 @@ class ACMeasurementModel:
         """Measured quantities at complex voltages ``v``, stacked in channel order."""
         c, net = self.channels, self.net
         vf, vt = v[net.f], v[net.t]
-        sbus = v * np.conj(self.ybus @ v)
+        sbus = v * np.conj(matvec(self.ybus, v))
         sf = vf * np.conj(self.yff * vf + self.yft * vt)
         st = vt * np.conj(self.ytf * vf + self.ytt * vt)
         return np.concatenate([sbus.real[c.p_inj], sbus.imag[c.q_inj], sf.real[c.p_from],

@@ -35,6 +35,7 @@ import scipy.sparse.linalg as spla
 from gridopt.measurement import ACMeasurementModel, DCMeasurementModel, MeasurementSet
 from gridopt.network import Network
 from gridopt.powerflow import run_ac_pf
+from gridopt.sparse_util import matvec
 
 
 def reading_sigma(net: Network, channels: MeasurementSet, accuracy: float,
@@ -96,7 +97,7 @@ class InjectionResponse:
     def vector(self, dp: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
         """The measurement change ``c = H(x) a`` (channel order of the model)."""
         a = self.angles(dp, x)
-        return np.asarray(self._H @ a).ravel()
+        return np.asarray(matvec(self._H, a)).ravel()
 
 
 def dfacts_candidates(net: Network) -> np.ndarray:

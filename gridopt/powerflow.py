@@ -30,6 +30,7 @@ from gridopt.errors import NetworkError
 from gridopt.fastlu import AVAILABLE as FAST_LU
 from gridopt.fastlu import PIVOT_RTOL, FixedPatternLU
 from gridopt.network import Admittances, BusTypes, Network, bus_types
+from gridopt.sparse_util import matvec
 
 
 class NewtonRaphson:
@@ -325,13 +326,13 @@ class ACPowerFlow:
         v, converged, it, norm = lay.nr.solve(ybus, sbus, v, tol=tol, max_iter=max_iter)
         k = lay.slack
         if lay.reports_slack:
-            sinj = v * np.conj(ybus @ v)
+            sinj = v * np.conj(matvec(ybus, v))
             slack_pg = float(sinj.real[k] + pd[k] - pg[lay.slack_others].sum())
         else:
             slack_pg = float("nan")
         base = net.base_mva
-        sf = v[net.f] * np.conj(yf @ v) * base
-        st = v[net.t] * np.conj(yt @ v) * base
+        sf = v[net.f] * np.conj(matvec(yf, v)) * base
+        st = v[net.t] * np.conj(matvec(yt, v)) * base
         return ACCheckCore(v=v, converged=converged, iterations=it, mismatch=norm, slack=k,
                            slack_pg=slack_pg, sf=sf, st=st)
 

@@ -11,6 +11,54 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+try:
+    import numba
+except ImportError:                  # pragma: no cover - numba is a dependency
+    numba = None
+
+_MATVEC_DTYPES = (np.dtype(np.float64), np.dtype(np.complex128))
+
+
+if numba is not None:
+    @numba.njit(cache=True, nogil=True)
+    def _csr_matvec(indptr, indices, data, x, out):  # pragma: no cover - jitted
+        # scipy's csr_matvec, term for term: out[i] = sum over the row in storage order
+        for i in range(out.size):
+            acc = out[i]
+            for k in range(indptr[i], indptr[i + 1]):
+                acc += data[k] * x[indices[k]]
+            out[i] = acc
+
+    @numba.njit(cache=True, nogil=True)
+    def _csc_matvec(indptr, indices, data, x, out):  # pragma: no cover - jitted
+        # scipy's csc_matvec, term for term: column by column, scattered in storage order
+        for j in range(indptr.size - 1):
+            xj = x[j]
+            for k in range(indptr[j], indptr[j + 1]):
+                out[indices[k]] += data[k] * xj
+else:                                # pragma: no cover - numba is a dependency
+    _csr_matvec = _csc_matvec = None
+
+
+def matvec(a: sp.spmatrix, x: np.ndarray) -> np.ndarray:
+    """``a @ x`` for a CSR or CSC matrix and a vector, the same numbers as scipy's to the last
+    bit (its kernels' summation order, no fused multiply-add).
+
+    Why: scipy's ``@`` spends several microseconds in Python-level checks and dispatch before
+    its C++ kernel runs, more than the arithmetic on the small matrices of a per-step OPF,
+    power flow or state estimate (a dozen products per microgrid and step); the compiled loop
+    here is called directly. Any other case (another format or dtype, a float matrix with a
+    complex vector, a shape mismatch, no numba) is scipy's ``a @ x``, errors included.
+    """
+    fmt = a.format
+    if (_csr_matvec is not None and type(x) is np.ndarray and x.ndim == 1
+            and x.dtype == a.dtype and x.dtype in _MATVEC_DTYPES
+            and x.shape[0] == a.shape[1] and fmt in ("csr", "csc")):
+        out = np.zeros(a.shape[0], x.dtype)
+        (_csr_matvec if fmt == "csr" else _csc_matvec)(a.indptr, a.indices, a.data, x, out)
+        return out
+    return a @ x
+
 
 class FixedPattern:
     """Entry ``k`` adds ``coef[k] * values[src[k]]`` to position ``(rows[k], cols[k])``.
@@ -44,7 +92,7 @@ class FixedPattern:
 
     def data(self, values: np.ndarray) -> np.ndarray:
         """The CSR value array for ``values``."""
-        return self.map @ values
+        return matvec(self.map, values)
 
     def matrix(self, values: np.ndarray, out: sp.csr_matrix | None = None) -> sp.csr_matrix:
         """The CSR matrix for ``values`` (shares the pattern arrays, owns its data).
@@ -53,7 +101,7 @@ class FixedPattern:
         is overwritten in place and ``out`` returned: no new matrix object, which matters in
         hot loops where scipy's constructor checks cost more than the arithmetic.
         """
-        data = self.map @ values
+        data = matvec(self.map, values)
         if out is not None and out.data.shape == data.shape and out.data.dtype == data.dtype:
             out.data[:] = data
             return out

@@ -95,6 +95,7 @@ from gridopt.errors import GridoptError
 from gridopt.microgrid import ClusterPreset, preset
 from gridopt.mtd import InjectionResponse, reading_sigma
 from gridopt.opf.accheck import ac_check
+from gridopt.sparse_util import matvec
 
 STAGES = ("opf", "ac_check", "estimation", "detector", "other")
 # the clock of env.timings (benchmarks set time.process_time to split CPU time by stage)
@@ -628,10 +629,10 @@ class MicrogridClusterEnv(ParallelEnv):
         est_ = m.estimator
         th = np.angle(r["v"])
         th = th - th[m.meter.model.ref] + m.va_ref
-        offset = r["z_true"] - (est_.Hs @ th[m.meter.model.nonref] + est_.z0)
+        offset = r["z_true"] - (matvec(est_.Hs, th[m.meter.model.nonref]) + est_.z0)
         est = est_.estimate(r["z"] - offset)
         r["residual_rise"] = est_.residual_rise(r["c"]) if np.any(r["c"]) else 0.0
-        p_hat = (est_.Hs @ est.state + est_.z0 + offset)[m.inj_rows] * m.net.base_mva
+        p_hat = (matvec(est_.Hs, est.state) + est_.z0 + offset)[m.inj_rows] * m.net.base_mva
         bes = r["res"].bes.p_mw if r["res"] is not None and len(m.mg.bes) else None
         loads = m.operator.estimated_loads(p_hat, r["pg_checked"], bes, r["islanded"])
         r["offset"] = offset
