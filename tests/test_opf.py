@@ -755,3 +755,39 @@ def test_the_compiled_build_keeps_memory_linear_in_the_non_zeros():
         per_nnz[name] = c.stored_nbytes() / nnz
     assert max(per_nnz.values()) < 1.5 * min(per_nnz.values()), per_nnz
     assert max(per_nnz.values()) < 200.0, per_nnz           # bytes per non-zero
+
+
+def test_stacked_parameters_and_data_equal_the_straightforward_computation():
+    """The compiled problem keeps its stacked parameter vector current as values are set (and
+    slices the map's output); after re-solves with changed set-points it equals the vector
+    gathered from every parameter's value, column-major, and the data equal the map's scipy
+    product split at the cuts. The D-FACTS susceptances, computed on those lines only, equal
+    ``Network.dc_susceptance`` on every line."""
+    case = load_case("case30")
+    bes = [BESUnit(bus=b, p_mw=5.0, e_mwh=10.0) for b in (4, 11)]
+    opf = DCOPF(case, dfacts=[DFactsLine(r) for r in (5, 9, 20)], bes=bes, boundary_bus=3)
+    c = opf.compiled
+    rng = np.random.default_rng(0)
+    pd0 = case.bus[:, idx.PD]
+    for _ in range(4):
+        dx = rng.uniform(-0.2, 0.2, 3)
+        x = opf.set_parameters(dx=dx, pd_mw=pd0 * rng.uniform(0.8, 1.2, pd0.size),
+                               bes_mw=rng.uniform(-5, 5, 2), soc_mwh=rng.uniform(2, 8, 2),
+                               export_mw=float(rng.uniform(-5, 5)),
+                               islanded=bool(rng.random() < 0.5))
+        ref = np.zeros(c.n_param)
+        ref[-1] = 1.0
+        for start, stop, pid in c._param_slices:
+            ref[start:stop] = c.values[pid].ravel(order="F")
+        np.testing.assert_array_equal(c.param_vector(), ref)
+        vec = c._map @ ref
+        for got, want in zip(c.data_arrays(), np.split(vec, c._cuts[1:-1])):
+            if np.ndim(got) == 0:                          # d
+                assert got == want[0]
+            elif got.size == c.m:                          # b: scattered onto its rows
+                np.testing.assert_array_equal(got[c._b_pos], want)
+            else:
+                np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(c.value(opf.p_bd),
+                                      opf.net.dc_susceptance(x)[opf.dfacts_pos])
+        assert opf.compiled.solve().status == cp.OPTIMAL

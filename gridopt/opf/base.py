@@ -424,10 +424,12 @@ class OPFModel:
             if arr.size != len(self.dfacts):
                 raise NetworkError(f"dx has {arr.size} entries, the OPF has {len(self.dfacts)} "
                                    "D-FACTS devices")
-        if not np.isfinite(arr).all():
-            raise NetworkError("dx contains NaN or Inf")
-        lo, hi = self._dx_bounds
-        if (arr < lo - 1e-12).any() or (arr > hi + 1e-12).any():
+        lo_ok, hi_ok = self._dx_limits
+        # one test for the common case (NaN fails it too); the messages come from the details
+        if not ((arr >= lo_ok) & (arr <= hi_ok)).all():
+            if not np.isfinite(arr).all():
+                raise NetworkError("dx contains NaN or Inf")
+            lo, hi = self._dx_bounds
             k = int(np.flatnonzero((arr < lo - 1e-12) | (arr > hi + 1e-12))[0])
             raise NetworkError(f"dx = {arr[k]:g} on branch row {self.dfacts[k].row} is outside "
                                f"[{lo[k]:g}, {hi[k]:g}]")
@@ -438,6 +440,20 @@ class OPFModel:
     def _dx_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return (np.array([d.dx_min for d in self.dfacts]),
                 np.array([d.dx_max for d in self.dfacts]))
+
+    @functools.cached_property
+    def _dx_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """The accepted range of ``dx``: the devices' bounds widened by 1e-12."""
+        lo, hi = self._dx_bounds
+        return lo - 1e-12, hi + 1e-12
+
+    @functools.cached_property
+    def _bes_accepted(self) -> tuple[np.ndarray, np.ndarray]:
+        """The largest set-point magnitude (MW) and state of charge (MWh) accepted per BES
+        unit: the power limit and the capacity, widened by the tolerances of
+        :meth:`set_parameters`."""
+        p_max, e_max = self._bes_limits
+        return p_max * (1 + 1e-9), e_max + 1e-9
 
     @functools.cached_property
     def _bes_limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -479,19 +495,22 @@ class OPFModel:
         nb, nbes = self.net.n_bus, len(self.bes)
         x = self.reactances(dx)
         self._set_network_parameters(x)
-        pd = _vector(pd_mw, nb, "pd_mw", self.pd0 * self.base) / self.base
-        qd = _vector(qd_mvar, nb, "qd_mvar", self.qd0 * self.base) / self.base
+        pd = (self.pd0 * self.base if pd_mw is None else _vector(pd_mw, nb, "pd_mw")) / self.base
+        qd = (self.qd0 * self.base if qd_mvar is None else _vector(qd_mvar, nb, "qd_mvar")) \
+            / self.base
         self._set(self.p_pd, pd)
         self._set(self.p_qd, qd)
-        positive = pd[self.load_bus] > 0
-        self._set(self.p_shed_p, np.where(positive, pd[self.load_bus], 0.0))
+        pd_load = pd[self.load_bus]
+        positive = pd_load > 0
+        self._set(self.p_shed_p, np.where(positive, pd_load, 0.0))
         self._set(self.p_shed_q, np.where(positive, qd[self.load_bus], 0.0))
         if nbes:
-            setpoint_mw = _vector(bes_mw, nbes, "bes_mw", np.zeros(nbes))
-            p_max, e_max = self._bes_limits
+            setpoint_mw = np.zeros(nbes) if bes_mw is None else _vector(bes_mw, nbes, "bes_mw")
+            p_ok, e_ok = self._bes_accepted
             # a set-point beyond the power limit is refused, never handed to the solver: its
             # deviation penalty would then dwarf every other term and wreck the numerics
-            for k in np.flatnonzero(np.abs(setpoint_mw) > p_max * (1 + 1e-9)):
+            beyond = np.abs(setpoint_mw) > p_ok
+            for k in (np.flatnonzero(beyond) if beyond.any() else ()):
                 u = self.bes[k]
                 raise NetworkError(f"BES {k} at bus {u.bus}: set-point {setpoint_mw[k]:g} MW "
                                    f"outside its range [{-u.p_mw:g}, {u.p_mw:g}] MW")
@@ -504,8 +523,9 @@ class OPFModel:
             weights[0] = np.where(setpoint > 0, against, 1.0)    # charging when told to discharge
             weights[2] = np.where(setpoint < 0, against, 1.0)    # discharging when told to charge
             self._set(self.p_dev_w, weights)
-            soc = _vector(soc_mwh, nbes, "soc_mwh", mid)
-            for k in np.flatnonzero((soc < -1e-9) | (soc > e_max + 1e-9)):
+            soc = mid.copy() if soc_mwh is None else _vector(soc_mwh, nbes, "soc_mwh")
+            outside = (soc < -1e-9) | (soc > e_ok)
+            for k in (np.flatnonzero(outside) if outside.any() else ()):
                 u = self.bes[k]
                 raise NetworkError(f"BES {k} at bus {u.bus}: state of charge {soc[k]:g} MWh "
                                    f"outside [0, {u.e_mwh:g}]")
@@ -692,9 +712,8 @@ def voltage_limits(case: Case, v_band: tuple[float, float] | None = None,
     return case.bus[:, idx.VMIN].astype(float).copy(), case.bus[:, idx.VMAX].astype(float).copy()
 
 
-def _vector(value: np.ndarray | None, n: int, name: str, default: np.ndarray) -> np.ndarray:
-    if value is None:
-        return np.asarray(default, float).copy()
+def _vector(value: np.ndarray, n: int, name: str) -> np.ndarray:
+    """``value`` as a flat float array of ``n`` finite entries (NetworkError otherwise)."""
     arr = np.asarray(value, float).ravel()
     if arr.size != n:
         raise NetworkError(f"{name} has {arr.size} entries, expected {n}")

@@ -45,6 +45,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from gridopt.errors import OPFError, OPFTooLargeError
+from gridopt.sparse_util import matvec
 
 FAST_SOLVERS = ("OSQP", "CLARABEL")
 
@@ -221,6 +222,7 @@ class CompiledProblem:
         self.values: dict[int, np.ndarray] = {
             p.id: np.asarray(p.value, float) for p in self.parameters if p.value is not None}
         self._shapes: dict[int, tuple[int, ...]] = {}
+        self._vec: np.ndarray | None = None     # the stacked parameters (fast path only)
         t0 = time.perf_counter()
         if self.solver in FAST_SOLVERS:
             limit = memory_limit_bytes(memory_limit_gib)
@@ -318,6 +320,16 @@ class CompiledProblem:
         self._map = sp.vstack(parts, format="csr")
         self._cuts = np.cumsum([0] + [p.shape[0] for p in parts])
         self._param_slices = [(col, col + p.size, p.id) for col, p in self.param_cols.values()]
+        # the stacked parameter vector, kept current by set_value (each value is written into
+        # its slot when set, not gathered from the dict at every solve), and the slices of
+        # the map's output, [P | q | d | A | b entries] (np.split costs more than the mat-vec)
+        self._slots = {pid: (start, stop) for start, stop, pid in self._param_slices}
+        self._vec = np.zeros(self.n_param)
+        self._vec[-1] = 1.0
+        for pid, arr in self.values.items():
+            self._write_slot(pid, arr)
+        cuts = [int(c) for c in self._cuts]
+        self._out_slices = tuple(slice(a, b) for a, b in zip(cuts[:-1], cuts[1:]))
         # matrix entries a parameter can move; the rest never change after the first setup, and
         # a solver update of those alone is ~4x cheaper (Clarabel rescales what it is sent)
         self._P_par = _parametric_rows(self._P_map)
@@ -353,18 +365,30 @@ class CompiledProblem:
             raise ValueError(f"parameter '{param.name()}' needs shape {param.shape}, "
                              f"got {arr.shape}")
         self.values[param.id] = arr
+        if self._vec is not None:
+            self._write_slot(param.id, arr)
+
+    def _write_slot(self, pid: int, arr: np.ndarray) -> None:
+        """Write a parameter's value into its slot of the stacked vector (cvxpy stacks a
+        matrix parameter column-major)."""
+        slot = self._slots.get(pid)
+        if slot is not None:
+            self._vec[slot[0]:slot[1]] = arr.ravel(order="F") if arr.ndim > 1 else arr
 
     def value(self, param: cp.Parameter) -> np.ndarray:
         return self.values[param.id]
 
     def param_vector(self) -> np.ndarray:
-        vec = np.zeros(self.n_param)
-        vec[-1] = 1.0
-        for start, stop, pid in self._param_slices:
-            if pid not in self.values:
-                raise ValueError(f"parameter '{self.param_cols[pid][1].name()}' has no value")
-            vec[start:stop] = self.values[pid].ravel(order="F")
-        return vec
+        """The stacked parameter vector ``[params, 1]`` of the compiled map (a copy)."""
+        return self._current_vector().copy()
+
+    def _current_vector(self) -> np.ndarray:
+        if len(self.values) < len(self._param_slices):
+            for _, _, pid in self._param_slices:
+                if pid not in self.values:
+                    raise ValueError(f"parameter '{self.param_cols[pid][1].name()}' has no "
+                                     "value")
+        return self._vec
 
     def data_arrays(self) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]:
         """``(P values, q, d, A values, b)``: the value arrays on the fixed patterns.
@@ -373,13 +397,14 @@ class CompiledProblem:
         :data:`SOLVER_DATA_LIMIT` (one vectorised check).
         """
         with np.errstate(over="ignore", invalid="ignore"):
-            vec = self._map @ self.param_vector()
+            vec = matvec(self._map, self._current_vector())
             ok = bool((np.abs(vec) < SOLVER_DATA_LIMIT).all())
         if not ok:
             bad = vec[~(np.abs(vec) < SOLVER_DATA_LIMIT)][0]
             raise _BadDataError(f"the problem data hold {bad:g}: not finite or beyond "
                                 f"{SOLVER_DATA_LIMIT:g}, which solvers cannot represent")
-        p, q, d, a, bv = np.split(vec, self._cuts[1:-1])
+        sp_, sq, sd, sa, sb = self._out_slices
+        p, q, d, a, bv = vec[sp_], vec[sq], vec[sd], vec[sa], vec[sb]
         b = np.zeros(self.m)
         b[self._b_pos] = bv
         return p, q, float(d[0]), a, b

@@ -12,6 +12,8 @@ rebuild; all other lines' terms are constant matrices.
 
 from __future__ import annotations
 
+import functools
+
 import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
@@ -20,6 +22,7 @@ from gridopt import idx
 from gridopt.opf.base import TIE_BREAK, OPFModel
 from gridopt.opf.compiled import SolveOutcome
 from gridopt.opf.result import OPFResult
+from gridopt.sparse_util import matvec
 
 
 class DCOPF(OPFModel):
@@ -104,6 +107,10 @@ class DCOPF(OPFModel):
         self._A, self._b0 = A, b0
         return cons, penalty
 
+    @functools.cached_property
+    def _dfacts_tap(self) -> np.ndarray:
+        return self.net.tap_ratio[self.dfacts_pos]
+
     def _check_network_data(self) -> None:
         net = self.net
         b0 = net.dc_susceptance()
@@ -113,14 +120,21 @@ class DCOPF(OPFModel):
                       "SHIFT", "degrees (its injection b shift)")
 
     def _set_network_parameters(self, x: np.ndarray) -> None:
-        if self.dfacts_pos.size:
-            self._set(self.p_bd, self.net.dc_susceptance(x)[self.dfacts_pos])
+        """The D-FACTS lines' susceptances ``1 / (x tap)``, computed on those lines only (the
+        other lines' reactances are the case's, checked when the OPF was built); a zero
+        reactance raises through :meth:`Network.dc_susceptance`, as before."""
+        dpos = self.dfacts_pos
+        if dpos.size:
+            xd = x[dpos]
+            if (xd == 0).any():
+                self.net.dc_susceptance(x)
+            self._set(self.p_bd, 1.0 / (xd * self._dfacts_tap))
 
     def _network_result(self, out: SolveOutcome, res: OPFResult) -> None:
         net, base = self.net, self.base
         th = out.values[self.theta.id]
         b = 1.0 / (res.reactance * net.tap_ratio)     # dc_susceptance: x checked already
-        flows = b * (self._A @ th - net.shift_rad)
+        flows = b * (matvec(self._A, th) - net.shift_rad)
         res.flow_mw[net.branch_rows] = flows * base
         for lines, s in self._limited.values():
             slack = np.maximum(out.values[s.id], 0.0) * base
