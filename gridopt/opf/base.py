@@ -148,7 +148,7 @@ class GenCosts:
 
     def value(self, pg_mw: np.ndarray) -> float:
         """Cost in $/h of dispatch ``pg_mw`` (in-service order)."""
-        total = float(np.sum(self.c2 * pg_mw ** 2 + self.c1 * pg_mw + self.c0))
+        total = float((self.c2 * pg_mw ** 2 + self.c1 * pg_mw + self.c0).sum())
         for k, m, c in zip(self.pwl_gens, self.pwl_slopes, self.pwl_intercepts):
             total += float(np.max(m * pg_mw[k] + c))
         return total
@@ -442,6 +442,11 @@ class OPFModel:
                 np.array([d.dx_max for d in self.dfacts]))
 
     @functools.cached_property
+    def _upstream_no_load_cost(self) -> float:
+        """The upstream generators' constant cost terms ($/h), not incurred when islanded."""
+        return float(np.sum(self.costs.c0[self.upstream]))
+
+    @functools.cached_property
     def _dx_limits(self) -> tuple[np.ndarray, np.ndarray]:
         """The accepted range of ``dx``: the devices' bounds widened by 1e-12."""
         lo, hi = self._dx_bounds
@@ -646,7 +651,9 @@ class OPFModel:
         pg_all[net.gen_rows] = pg
         shed = np.zeros(net.n_bus)
         if self.load_bus.size:
-            frac = np.clip(val[self.v_shed.id], 0.0, 1.0)
+            # clipped to [0, 1] (np.minimum/np.maximum: np.clip's wrapper costs more than the
+            # arithmetic; they differ only in the sign of a zero, which the next line sets)
+            frac = np.minimum(np.maximum(val[self.v_shed.id], 0.0), 1.0)
             frac[frac < 1e-9] = 0.0
             shed[self.load_bus] = frac * self._get(self.p_shed_p) * base
         nbes = len(self.bes)
@@ -668,7 +675,7 @@ class OPFModel:
         gen_cost = self.costs.value(pg)
         if islanded and self.upstream.size:
             # the upstream generators are disconnected: their no-load cost is not incurred
-            gen_cost -= float(np.sum(self.costs.c0[self.upstream]))
+            gen_cost -= self._upstream_no_load_cost
         wear = 0.0
         for w, c, d in zip(self._bes_wear.tolist(), ch.tolist(), dis.tolist()):
             wear += w * (c + d)             # the same sum, term by term, as over the units
