@@ -120,11 +120,17 @@ class Operator:
         operator estimates, ``G_b`` its own generators' outputs (``pg_mw`` per case row) and
         BES outputs there. Returns ``(buses, loads_mw)``."""
         buses = self.est_bus_islanded if islanded else self.est_bus
-        G = np.zeros(self.net.n_bus)
+        at, add = [], []
         if pg_mw is not None:
-            np.add.at(G, self.net.gen_bus, pg_mw[self.gen_rows])
+            at.append(self.net.gen_bus)
+            add.append(pg_mw[self.gen_rows])
         if bes_mw is not None and len(self.opf.bes):
-            np.add.at(G, self.opf.bes_bus, bes_mw)
+            at.append(self.opf.bes_bus)
+            add.append(np.asarray(bes_mw, float))
+        # one bincount over generators then BES units: the additions np.add.at made, in the
+        # same order (so the same sums), without its per-call overhead
+        G = np.bincount(np.concatenate(at), np.concatenate(add), self.net.n_bus) if at \
+            else np.zeros(self.net.n_bus)
         return buses, G[buses] - p_inj_mw[buses]
 
     def next_belief(self, k_next: int, estimate: tuple[np.ndarray, np.ndarray] | None
