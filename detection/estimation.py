@@ -345,7 +345,12 @@ class _GainPattern:
         self.pa, self.pb, self.prow, self.n, self.nnz = pa, pb, prow, n, uniq.size
 
     def values(self, hdata: np.ndarray, w2: np.ndarray) -> np.ndarray:
-        return np.bincount(self.target, weights=hdata[self.pa] * hdata[self.pb] * w2[self.prow],
+        """G's CSC data for H's data ``hdata`` and the weights ``w2``. The weights gathered
+        per product, ``w2[prow]``, are kept for the last ``w2`` object passed (an estimator's
+        weights never change; every D-FACTS step refills G), the products' order unchanged."""
+        if w2 is not getattr(self, "_w2", None):
+            self._w2, self._w2_prod = w2, w2[self.prow]
+        return np.bincount(self.target, weights=hdata[self.pa] * hdata[self.pb] * self._w2_prod,
                            minlength=self.nnz)
 
     def matrix(self, vals: np.ndarray) -> sp.csc_matrix:
