@@ -33,6 +33,7 @@ from detection.meter import Meter
 from gridopt import idx
 from gridopt.fastlu import AVAILABLE as FAST_LU
 from gridopt.fastlu import FixedPatternLU
+from gridopt.sparse_util import matvec
 
 
 @dataclass
@@ -251,8 +252,8 @@ class DCStateEstimator:
         if self.K is not None:
             state = self.K @ zc
         else:
-            state = self._gain_solve(self._HsT @ (self.w2 * zc))
-        r = zc - self.Hs @ state
+            state = self._gain_solve(matvec(self._HsT, self.w2 * zc))
+        r = zc - matvec(self.Hs, state)
         theta = np.full(self.meter.net.n_bus, self.va_ref)
         theta[self.meter.model.nonref] = state
         return Estimate(state=state, residual=r, J=float(np.sum((r * self.w) ** 2)),
@@ -263,8 +264,8 @@ class DCStateEstimator:
         noise-free residual, the non-centrality of ``J`` under the attack (exact: the
         estimator is linear)."""
         c = np.asarray(c, float)
-        state = self._gain_solve(self._HsT @ (self.w2 * c))
-        r = (c - self.Hs @ state) * self.w
+        state = self._gain_solve(matvec(self._HsT, self.w2 * c))
+        r = (c - matvec(self.Hs, state)) * self.w
         return float(r @ r)
 
     def omega_diag(self) -> np.ndarray:
@@ -344,7 +345,12 @@ class _GainPattern:
         self.pa, self.pb, self.prow, self.n, self.nnz = pa, pb, prow, n, uniq.size
 
     def values(self, hdata: np.ndarray, w2: np.ndarray) -> np.ndarray:
-        return np.bincount(self.target, weights=hdata[self.pa] * hdata[self.pb] * w2[self.prow],
+        """G's CSC data for H's data ``hdata`` and the weights ``w2``. The weights gathered
+        per product, ``w2[prow]``, are kept for the last ``w2`` object passed (an estimator's
+        weights never change; every D-FACTS step refills G), the products' order unchanged."""
+        if w2 is not getattr(self, "_w2", None):
+            self._w2, self._w2_prod = w2, w2[self.prow]
+        return np.bincount(self.target, weights=hdata[self.pa] * hdata[self.pb] * self._w2_prod,
                            minlength=self.nnz)
 
     def matrix(self, vals: np.ndarray) -> sp.csc_matrix:
