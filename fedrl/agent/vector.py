@@ -134,6 +134,21 @@ class VectorCluster:
             return [_slim(self._local.step(actions[0]), self.info_keys)]
         return self._broadcast("step", list(actions))
 
+    def send_step(self, j: int, action: dict) -> None:
+        """Start ``env.step(action)`` on copy ``j`` and return at once; :meth:`recv_step`
+        collects it. While copy ``j`` steps in its worker the caller can choose the next copy's
+        actions: the rollout overlaps acting with stepping instead of alternating them."""
+        if self._local is not None:
+            self._pending = action
+            return
+        self._conns[j].send(("step", action))
+
+    def recv_step(self, j: int) -> tuple:
+        """The 5-tuple of the step :meth:`send_step` started on copy ``j``."""
+        if self._local is not None:
+            return _slim(self._local.step(self._pending), self.info_keys)
+        return self._receive(self._conns[j])
+
     def call(self, name: str, *args) -> list:
         """A method of every copy's environment (e.g. ``islanding_statistics``)."""
         if self._local is not None:

@@ -263,27 +263,30 @@ class Trainer:
             per_env = [{c.index: RolloutBuffer() for c in self.clients} for _ in eps]
             env_infos = [{c.index: [] for c in self.clients} for _ in eps]
             env_raw = [{c.index: [] for c in self.clients} for _ in eps]
-            for _ in range(self.k_steps):
-                actions = [{} for _ in eps]
-                pending = []
-                for c in self.clients:
-                    x = np.stack([c.obs_rms.normalize(o[c.name]) for o in obs])
-                    cobs = np.stack([np.stack([c.obs_rms.normalize(o[b]) for b in self.agents])
-                                     for o in obs]) if central else None
-                    a, logp, v = self._act(c, x, cobs, [g[c.index] for g in gens])
-                    for j in range(len(eps)):
-                        actions[j][c.name] = c.action_map.to_env(a[j], coins[j][c.index])
+            # pipelined over the copies: copy j's next actions are chosen as soon as its step
+            # returns, while the other copies are still stepping in their workers. Each copy's
+            # actions depend only on its own observations and generators, so the result is
+            # bit for bit that of stepping the copies in lockstep.
+            pending: list[list] = [[] for _ in eps]
+            for t in range(self.k_steps):
+                for j in range(len(eps)):
+                    if t > 0:
+                        obs[j] = self._record(self.vec.recv_step(j), pending[j], per_env[j],
+                                              env_infos[j], eps[j])
+                    actions, pending[j] = {}, []
+                    for c in self.clients:
+                        x = c.obs_rms.normalize(obs[j][c.name])[None]
+                        cobs = np.stack([c.obs_rms.normalize(obs[j][b])
+                                         for b in self.agents])[None] if central else None
+                        a, logp, v = self._act(c, x, cobs, [gens[j][c.index]])
+                        actions[c.name] = c.action_map.to_env(a[0], coins[j][c.index])
                         env_raw[j][c.index].append(np.asarray(obs[j][c.name]))
-                    pending.append((c, x, a, logp, v, cobs))
-                out = self.vec.step(actions)
-                for c, x, a, logp, v, cobs in pending:
-                    for j, (_, rew, term, _, info) in enumerate(out):
-                        per_env[j][c.index].add(obs=x[j], action=a[j], logprob=logp[j],
-                                                reward=rew[c.name], value=v[j],
-                                                terminated=term[c.name],
-                                                critic_obs=None if cobs is None else cobs[j])
-                        env_infos[j][c.index].append(info[c.name] | {"episode": eps[j]})
-                obs = [o for o, *_ in out]
+                        pending[j].append((c, x[0], a[0], logp[0], v[0],
+                                           None if cobs is None else cobs[0]))
+                    self.vec.send_step(j, actions)
+            for j in range(len(eps)):
+                obs[j] = self._record(self.vec.recv_step(j), pending[j], per_env[j],
+                                      env_infos[j], eps[j])
             for c in self.clients:                      # bootstrap at the K-step truncation
                 for j, o in enumerate(obs):
                     x = torch.as_tensor(c.obs_rms.normalize(o[c.name]))[None]
@@ -301,6 +304,18 @@ class Trainer:
                     infos[c.index].extend(env_infos[j][c.index])
                     raw[c.index].extend(env_raw[j][c.index])
         return bufs, infos, {i: np.stack(x) for i, x in raw.items()}
+
+    @staticmethod
+    def _record(step_out: tuple, pending: list, buffers: dict, infos: dict,
+                episode: int) -> dict:
+        """Store one copy's step (the actions in ``pending``, the rewards and infos in
+        ``step_out``) in its buffers; return its next observations."""
+        obs, rew, term, _, info = step_out
+        for c, x, a, logp, v, cobs in pending:
+            buffers[c.index].add(obs=x, action=a, logprob=logp, reward=rew[c.name], value=v,
+                                 terminated=term[c.name], critic_obs=cobs)
+            infos[c.index].append(info[c.name] | {"episode": episode})
+        return obs
 
     def _discounted(self, rewards: np.ndarray, ends: list[bool]) -> np.ndarray:
         """The running discounted return ``G_t = gamma G_{t-1} + r_t`` of every step, restarted
