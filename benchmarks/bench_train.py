@@ -127,7 +127,18 @@ def speed_run(preset: str, seed: int, rounds: int) -> dict:
             "learn_s": float(sum(r["learn_s"] for r in rows)),
             "round_s_median": float(np.median([r["wall_s"] for r in rows])),
             "env_steps_per_s_median": float(np.median([r["env_steps_per_s"] for r in rows])),
-            "loadavg_before": list(load0), "loadavg_after": list(os.getloadavg())}
+            "loadavg_before": list(load0), "loadavg_after": list(os.getloadavg()),
+            "commit": _git_commit()}
+
+
+def _git_commit() -> str | None:
+    """The project's commit the timing is of (None outside a git checkout)."""
+    import subprocess
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
 
 
 def _record(preset: str, seed: int, cfg, rows: list[dict], ev: dict, timing: dict) -> dict:
