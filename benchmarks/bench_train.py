@@ -66,11 +66,12 @@ def stored_run(root: str, preset: str, seed: int, rounds: int, eval_episodes: in
                     "timing_source": f"stored run {run.folder.root}"})
 
 
-def one_run(preset: str, seed: int, rounds: int, eval_episodes: int) -> dict:
+def _train(preset: str, seed: int, rounds: int) -> tuple:
+    """Calibrate the env and train ``rounds`` rounds of the default configuration, timed:
+    ``(cfg, rows, final state, timing)``; the rounds print every 10."""
     from fedrl.cli.train import auto_envs
     from fedrl.env import make_env
     from fedrl.train.config import TrainConfig
-    from fedrl.train.evaluate import evaluate
     from fedrl.train.loop import Trainer
 
     t0 = time.perf_counter()
@@ -81,20 +82,35 @@ def one_run(preset: str, seed: int, rounds: int, eval_episodes: int) -> dict:
                       envs=auto_envs(TrainConfig().episodes))
     tr = Trainer(cfg, None, calibration=env.calibration_state())
     rows = []
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     for r in range(rounds):
         rows.append(tr.run_round(r))
         if r % 10 == 9:
             print(f"  {preset} seed {seed} round {r + 1}: reward {rows[-1]['mean_reward']:.2f}",
                   flush=True)
-    train_s = time.perf_counter() - t1
+    timing = {"calibration_s": calib_s, "train_s": time.perf_counter() - t1,
+              "main_process_cpu_s": time.process_time() - c1}
     final = tr.final_state()
     tr.close()
+    return cfg, rows, final, timing
+
+
+def _round_timing(rows: list[dict]) -> dict:
+    """The stored per-round timings of a run, summed (stages) or as medians."""
+    return {"env_s": float(sum(r["env_s"] for r in rows)),
+            "learn_s": float(sum(r["learn_s"] for r in rows)),
+            "round_s_median": float(np.median([r["wall_s"] for r in rows])),
+            "env_steps_per_s_median": float(np.median([r["env_steps_per_s"] for r in rows]))}
+
+
+def one_run(preset: str, seed: int, rounds: int, eval_episodes: int) -> dict:
+    from fedrl.train.evaluate import evaluate
+
+    cfg, rows, final, timing = _train(preset, seed, rounds)
     t2 = time.perf_counter()
     ev = evaluate(final, episodes=eval_episodes)
-    eval_s = time.perf_counter() - t2
     return _record(preset, seed, cfg, rows, ev,
-                   {"calibration_s": calib_s, "train_s": train_s, "eval_s": eval_s,
+                   {**timing, "eval_s": time.perf_counter() - t2,
                     "timing_source": "this process"})
 
 
@@ -102,31 +118,11 @@ def speed_run(preset: str, seed: int, rounds: int) -> dict:
     """Train ``rounds`` rounds of the default configuration and time them, nothing else: the
     speed figure, measured apart from the learning runs so that it can be taken on a quiet
     machine (the load average before and after is written beside it)."""
-    from fedrl.cli.train import auto_envs
-    from fedrl.env import make_env
-    from fedrl.train.config import TrainConfig
-    from fedrl.train.loop import Trainer
-
     load0 = os.getloadavg()
-    t0 = time.perf_counter()
-    env = make_env(preset, seed=seed)
-    env.reset(seed=seed)
-    calib_s = time.perf_counter() - t0
-    cfg = TrainConfig(preset=preset, seed=seed, rounds=rounds,
-                      envs=auto_envs(TrainConfig().episodes))
-    tr = Trainer(cfg, None, calibration=env.calibration_state())
-    t1, c1 = time.perf_counter(), time.process_time()
-    rows = [tr.run_round(r) for r in range(rounds)]
-    train_s, main_cpu_s = time.perf_counter() - t1, time.process_time() - c1
-    tr.close()
-    print(f"  {preset} seed {seed}: {rounds} rounds in {train_s:.0f} s", flush=True)
-    return {"preset": preset, "seed": seed, "rounds": rounds, "envs": cfg.envs,
-            "calibration_s": calib_s, "train_s": train_s,
-            "main_process_cpu_s": main_cpu_s,
-            "env_s": float(sum(r["env_s"] for r in rows)),
-            "learn_s": float(sum(r["learn_s"] for r in rows)),
-            "round_s_median": float(np.median([r["wall_s"] for r in rows])),
-            "env_steps_per_s_median": float(np.median([r["env_steps_per_s"] for r in rows])),
+    cfg, rows, _, timing = _train(preset, seed, rounds)
+    print(f"  {preset} seed {seed}: {rounds} rounds in {timing['train_s']:.0f} s", flush=True)
+    return {"preset": preset, "seed": seed, "rounds": rounds, "envs": cfg.envs, **timing,
+            **_round_timing(rows),
             "loadavg_before": list(load0), "loadavg_after": list(os.getloadavg()),
             "commit": _git_commit()}
 
@@ -148,12 +144,7 @@ def _record(preset: str, seed: int, cfg, rows: list[dict], ev: dict, timing: dic
     return {"seed": seed, "preset": preset, "config": cfg.to_dict(), "curve": curve,
             "rise": {"first10": float(first.mean()), "last10": float(last.mean()),
                      "stderr": se, "z": float((last.mean() - first.mean()) / max(se, 1e-12))},
-            "timing": {**timing,
-                       "env_s": float(sum(r["env_s"] for r in rows)),
-                       "learn_s": float(sum(r["learn_s"] for r in rows)),
-                       "round_s_median": float(np.median([r["wall_s"] for r in rows])),
-                       "env_steps_per_s_median": float(np.median([r["env_steps_per_s"]
-                                                                  for r in rows]))},
+            "timing": {**timing, **_round_timing(rows)},
             "evaluation": {p: {k: v[k] for k in FIGS} | {"per_mg": {
                 a: {k: m[k] for k in FIGS if k in m} for a, m in v["per_mg"].items()}}
                 for p, v in ev["policies"].items()}}

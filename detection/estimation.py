@@ -155,7 +155,7 @@ class DCStateEstimator:
             Hs = model.pattern.matrix(self.meter.net.dc_susceptance(x))
             self.Hs = Hs
             self._HsT = Hs.T                 # a CSC view on the same arrays
-            self._gain = _GainPattern(Hs, self.meter.n)
+            self._gain = _GainPattern(Hs, self.meter.n, self.w2)
             g = self._gain
             self._g_rows = np.repeat(np.arange(g.n), np.diff(g.indptr))  # CSC: col-major
             self._g_diag = np.flatnonzero(g.indices == self._g_rows)
@@ -164,7 +164,7 @@ class DCStateEstimator:
             self._gvals: np.ndarray | None = None
             shifts = np.any(self.meter.net.shift_rad != 0)
             self._z0_zero = (not shifts) and self.va_ref == 0.0
-        gvals = self._gain.values(data, self.w2)
+        gvals = self._gain.values(data)
         g_max = np.abs(gvals[self._g_diag]).max()
         factor = None
         sparse = False
@@ -325,9 +325,10 @@ def largest_normalized_residual(estimator: DCStateEstimator | ACStateEstimator,
 
 class _GainPattern:
     """``G = H' W H`` on a fixed pattern: every product ``H[p,i] w_p H[p,j]`` of one row's
-    entries is summed into a precomputed position of G's CSC data."""
+    entries is summed into a precomputed position of G's CSC data. The weights ``w2`` are an
+    estimator's, fixed for its life: they are gathered per product once, here."""
 
-    def __init__(self, H: sp.csr_matrix, n: int) -> None:
+    def __init__(self, H: sp.csr_matrix, n: int, w2: np.ndarray) -> None:
         pa, pb, prow = [], [], []
         for p in range(H.shape[0]):
             lo, hi = H.indptr[p], H.indptr[p + 1]
@@ -342,14 +343,11 @@ class _GainPattern:
         uniq, self.target = np.unique(keys, return_inverse=True)
         self.indices = (uniq % n).astype(np.int64)
         self.indptr = np.r_[0, np.cumsum(np.bincount(uniq // n, minlength=n))].astype(np.int64)
-        self.pa, self.pb, self.prow, self.n, self.nnz = pa, pb, prow, n, uniq.size
+        self.pa, self.pb, self.n, self.nnz = pa, pb, n, uniq.size
+        self._w2_prod = np.asarray(w2, float)[prow]
 
-    def values(self, hdata: np.ndarray, w2: np.ndarray) -> np.ndarray:
-        """G's CSC data for H's data ``hdata`` and the weights ``w2``. The weights gathered
-        per product, ``w2[prow]``, are kept for the last ``w2`` object passed (an estimator's
-        weights never change; every D-FACTS step refills G), the products' order unchanged."""
-        if w2 is not getattr(self, "_w2", None):
-            self._w2, self._w2_prod = w2, w2[self.prow]
+    def values(self, hdata: np.ndarray) -> np.ndarray:
+        """G's CSC data for H's data ``hdata`` (every D-FACTS step or Newton iteration)."""
         return np.bincount(self.target, weights=hdata[self.pa] * hdata[self.pb] * self._w2_prod,
                            minlength=self.nnz)
 
@@ -374,7 +372,7 @@ class ACStateEstimator:
         self.va_ref = float(np.deg2rad(meter.net.case.bus[self.model.ref, idx.VA]))
         v = np.ones(meter.net.n_bus, complex)
         H = self.model.jacobian(v)
-        self._gain = _GainPattern(H, meter.n)
+        self._gain = _GainPattern(H, meter.n, self.w2)
         self._lu = FixedPatternLU(self._gain.indptr, self._gain.indices, meter.n) \
             if FAST_LU else None
         self._last_v: np.ndarray | None = None
@@ -402,7 +400,7 @@ class ACStateEstimator:
             v = self.model.voltage_from_state(state, self.va_ref)
             H = self.model.jacobian(v)
             r = z - self.model.h(v)
-            gvals = self._gain.values(H.data, self.w2)
+            gvals = self._gain.values(H.data)
             rhs = H.T @ (self.w2 * r)
             try:
                 dx = self._solve(gvals, rhs)
@@ -430,7 +428,7 @@ class ACStateEstimator:
         if v is None:
             raise ValueError("call estimate() first")
         Hs = self.model.jacobian(v)
-        G = self._gain.matrix(self._gain.values(Hs.data, self.w2))
+        G = self._gain.matrix(self._gain.values(Hs.data))
         H = Hs.toarray()
         factor = sla.cho_factor(G.toarray(), check_finite=False)
         hg = sla.cho_solve(factor, H.T, check_finite=False)

@@ -1,10 +1,11 @@
-"""N copies of the cluster environment stepped in lockstep, in worker processes.
+"""N copies of the cluster environment, stepped side by side in worker processes.
 
 SuperSuit cannot vectorise this environment (its agents' action spaces differ in size), so this
 is ours: :class:`VectorCluster` starts ``n`` workers, each building its own environment from
-the same options and the same detector calibration (calibrated once, in the parent), and steps
-them together: ``reset(seeds)`` and ``step(actions)`` take and return one entry per copy.
-``n = 1`` runs the environment in this process, with the same interface.
+the same options and the same detector calibration (calibrated once, in the parent):
+``reset(seeds)`` takes and returns one entry per copy, ``send_step(j, action)`` starts copy
+``j``'s step and ``recv_step(j)`` collects it, so that the caller can choose one copy's actions
+while the others step. ``n = 1`` runs the environment in this process, with the same interface.
 
 Workers are started with the ``spawn`` method: ``fork`` after torch has started its thread pool
 can deadlock a child for good (libgomp's state is copied mid-use; seen with SuperSuit's
@@ -83,6 +84,7 @@ class VectorCluster:
         self.info_keys = info_keys
         self.env_kwargs = dict(env_kwargs)
         self._local = None
+        self._pending: dict | None = None      # the in-process copy's action, sent not stepped
         self._conns = []
         self._procs = []
         if n == 1:
@@ -125,14 +127,6 @@ class VectorCluster:
         if self._local is not None:
             return [self._local.reset(seed=int(seeds[0]))]
         return self._broadcast("reset", [int(s) for s in seeds])
-
-    def step(self, actions: Sequence[dict]) -> list:
-        """``env.step(a)`` on every copy: a list of 5-tuples."""
-        if len(actions) != self.n:
-            raise ValueError(f"{self.n} action dicts needed, got {len(actions)}")
-        if self._local is not None:
-            return [_slim(self._local.step(actions[0]), self.info_keys)]
-        return self._broadcast("step", list(actions))
 
     def send_step(self, j: int, action: dict) -> None:
         """Start ``env.step(action)`` on copy ``j`` and return at once; :meth:`recv_step`
