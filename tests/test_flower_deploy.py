@@ -2,7 +2,12 @@
 SuperLink and four SuperNodes as subprocesses on free ports, the App bundle of
 ``deploy/flower`` submitted with ``flwr run``: plain, over TLS with authenticated SuperNodes,
 with a SuperNode killed or one past the round's timeout, and with the server's machine
-killed and the run resumed. Skipped where the ``flower`` extra is absent."""
+killed and the run resumed. Skipped where the ``flower`` extra is absent.
+
+The plain deployment runs with the suite; the four drills (TLS with an intruder, a SuperNode
+killed, one past the timeout, the server killed) start about forty processes and wait out
+round timeouts on purpose, nine minutes on 2 cores: they are marked ``deployment`` and run on
+their own, ``python -m pytest -q -m deployment`` (CI runs both)."""
 
 from __future__ import annotations
 
@@ -116,6 +121,7 @@ def test_a_localhost_deployment_of_four_supernodes_trains_two_rounds(tmp_path, c
             ["0000.json", "0001.json"]
 
 
+@pytest.mark.deployment
 def test_tls_with_authenticated_supernodes_refuses_an_unregistered_key(tmp_path,
                                                                      calibration30):
     out, seen = _deploy(tmp_path, calibration30, rounds=1, tls=True, intruder=True)
@@ -143,6 +149,7 @@ def test_tls_with_authenticated_supernodes_refuses_an_unregistered_key(tmp_path,
         assert (_own_folder(tmp_path, mg) / "final.pt").exists()
 
 
+@pytest.mark.deployment
 def test_a_supernode_killed_mid_run_is_absent_and_the_round_completes(tmp_path,
                                                                      calibration30):
     out, _ = _deploy(tmp_path, calibration30, settings="min-clients=3 round-timeout=90.0",
@@ -160,6 +167,7 @@ def test_a_supernode_killed_mid_run_is_absent_and_the_round_completes(tmp_path,
     assert not (_own_folder(tmp_path, "mg_4") / "rounds" / "0001.json").exists()
 
 
+@pytest.mark.deployment
 def test_a_supernode_past_the_round_timeout_is_absent_and_the_round_completes(
         tmp_path, calibration30):
     # mg_3 answers 110 s after its round started, 10 s past the round's timeout whatever the
@@ -192,6 +200,7 @@ def _checkpoint_phi0(tmp_path: Path, calibration: dict) -> np.ndarray:
     return phi0
 
 
+@pytest.mark.deployment
 def test_the_server_killed_mid_run_resumes_from_its_last_checkpoint(tmp_path, calibration30):
     from fedrl.train.config import TrainConfig
     from fedrl.train.loop import Trainer

@@ -96,7 +96,9 @@ class ActorHead(nn.Module):
 
     def forward(self, h: torch.Tensor) -> Normal | BoxPolicy:
         mu = self.net(h)
-        normal = Normal(mu, self.log_std.exp().expand_as(mu))
+        # no argument validation: a policy is built for every action and minibatch, and the
+        # checks cost as much as the head's forward pass (actions are checked by the env)
+        normal = Normal(mu, self.log_std.exp().expand_as(mu), validate_args=False)
         if self.beta is None:
             return normal
         return BoxPolicy(normal, self.beta, mu[..., self.beta],
@@ -126,7 +128,7 @@ class BoxPolicy:
         self.alpha = 1.0 + mode * conc
         self.beta_ = 1.0 + (1.0 - mode) * conc
         self.mode = mode
-        self.beta = Beta(self.alpha, self.beta_)
+        self.beta = Beta(self.alpha, self.beta_, validate_args=False)
 
     def _x(self, a: torch.Tensor) -> torch.Tensor:
         return ((a[..., self.sl] + 1.0) / 2.0).clamp(BETA_EPS, 1.0 - BETA_EPS)
