@@ -235,7 +235,10 @@ def main() -> None:
         quiet_runs += [speed_run("ieee118", s, args.rounds) for s in range(args.speed_118)]
         out = json.loads(Path(args.json).read_text()) if args.json and \
             Path(args.json).exists() else {"benchmark": "train", "machine": machine()}
-        out.setdefault("speed", {})["quiet_runs"] = quiet_runs
+        # a preset not measured this time keeps its earlier quiet run
+        earlier = [q for q in out.setdefault("speed", {}).get("quiet_runs", [])
+                   if q["preset"] not in {r["preset"] for r in quiet_runs}]
+        out["speed"]["quiet_runs"] = quiet_runs + earlier
         write(args.json, out)
         return
     runs = []

@@ -92,3 +92,51 @@ def test_smoothing_is_a_trailing_mean():
     got = _smooth(c, 4)
     for t in range(12):
         np.testing.assert_allclose(got[t], c[max(0, t - 3):t + 1].mean(axis=0))
+
+
+def test_the_transfer_trains_a_fresh_head_on_the_source_encoder_frozen(store, monkeypatch):
+    """Cross-MG transfer: MG dst acts with MG src's encoder, frozen, under a head of its own
+    that starts at the study's MTD amplitude; the other MGs keep their trained models."""
+    import torch
+
+    from fedrl.agent.networks import encoder_vector
+    from fedrl.studies import paper
+    from fedrl.train.loop import Trainer
+
+    s = Settings(presets=("ieee30",), seeds=1, rounds=1, episodes=1, transfer_rounds=1,
+                 transfer_init=0.25, env={"k_steps": 8})
+    run = store.run(s.config("ieee30", 0, mode="local"))
+    final = run.final
+    seen = {}
+    train = Trainer.train
+
+    def spy(tr, rounds=None):
+        dst = tr.clients[1]
+        with torch.no_grad():
+            mu = dst.model.actor.net(dst.model.encoder(torch.zeros(1, tr.obs_dim)))[0]
+        seen["amp"] = float(mu[dst.action_map.mtd].mean())
+        seen["before"] = encoder_vector(dst.model).copy()
+        out = train(tr, rounds)
+        seen["after"] = encoder_vector(dst.model).copy()
+        seen["others"] = [{k: v.clone() for k, v in c.model.state_dict().items()}
+                          for i, c in enumerate(tr.clients) if i != 1]
+        return out
+
+    monkeypatch.setattr(Trainer, "train", spy)
+    recall = paper._transfer(store, run, 0, 1, s)
+    assert np.isnan(recall) or 0.0 <= recall <= 1.0     # NaN: the episode held no burst
+    # the fresh head's mean amplitude is the study's (the policy mean's bias; a zero
+    # observation adds only the head's small initial weights)
+    assert seen["amp"] == pytest.approx(2 * 0.25 - 1, abs=0.05)
+    src = torch.nn.utils.parameters_to_vector(
+        [v for k, v in final["models"][0].items() if k.startswith("encoder.")])
+    np.testing.assert_array_equal(seen["before"], src.numpy())
+    np.testing.assert_array_equal(seen["after"], seen["before"])       # frozen
+    for k, other in zip((0, 2, 3), seen["others"]):          # trained models, not learning
+        for name, v in other.items():
+            assert torch.equal(v, final["models"][k][name]), name
+    # cached under the budget and the initial amplitude
+    assert (run.folder.root / "transfer" / "0-1-r1-e1-a0.25.json").exists()
+    monkeypatch.setattr(Trainer, "train", None)              # the cache: nothing trained
+    again = paper._transfer(store, run, 0, 1, s)
+    assert again == recall or (np.isnan(again) and np.isnan(recall))

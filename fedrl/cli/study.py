@@ -8,7 +8,14 @@ import json
 import os
 import sys
 
-from fedrl.cli.common import EXIT_INTERRUPTED, EXIT_OK, InputError, check_writable, json_safe
+from fedrl.cli.common import (
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    InputError,
+    check_writable,
+    finite_float,
+    json_safe,
+)
 
 HELP = {
     "fl-vs-local": "tab:flnofl_real and fig:detrate_quality: FL against Non-FL, cross-MG "
@@ -38,11 +45,14 @@ def _settings(args: argparse.Namespace):
                         ("--transfer-rounds", args.transfer_rounds, 0)):
         if v < lo:
             raise InputError(f"{name} must be >= {lo}, got {v}")
+    if not 0.0 <= args.transfer_init <= 1.0:
+        raise InputError(f"--transfer-init must be in [0, 1], got {args.transfer_init}")
     env = {"k_steps": args.k_steps} if args.k_steps else None
     if args.k_steps is not None and args.k_steps < 4:
         raise InputError(f"--k-steps must be >= 4, got {args.k_steps}")
     return Settings(presets=presets, seeds=args.seeds, rounds=args.rounds,
-                    episodes=args.episodes, transfer_rounds=args.transfer_rounds, env=env)
+                    episodes=args.episodes, transfer_rounds=args.transfer_rounds,
+                    transfer_init=args.transfer_init, env=env)
 
 
 def cmd_paper_study(args: argparse.Namespace) -> int:
@@ -138,6 +148,10 @@ def _common(p: argparse.ArgumentParser, byzantine: bool = False) -> None:
     p.add_argument("--transfer-rounds", type=int, default=10, dest="transfer_rounds",
                    help="fl-vs-local: head-training rounds of the cross-MG transfer (10; 0 "
                         "skips it)")
+    p.add_argument("--transfer-init", type=finite_float, default=0.5, dest="transfer_init",
+                   help="fl-vs-local: the MTD amplitude in [0, 1] the transfer's fresh head "
+                        "starts at (0.5; at 1 a head detects at the ceiling whatever encoder "
+                        "it reads)")
     p.add_argument("--k-steps", type=int, default=None, dest="k_steps",
                    help="steps per episode (the paper's 48; smaller only to try a study "
                         "quickly)")
@@ -161,7 +175,7 @@ def add_parsers(sub) -> None:
                     "brackets), PNG figures and result.json. Interrupted studies resume from "
                     "the last finished round of each run.",
         epilog="Example: brfed study fl-vs-local --presets ieee30 --seeds 3. Each run takes "
-               "about 8 minutes on ieee30 and 9 on ieee118 on 2 cores; --dry-run shows how "
+               "about 5 minutes on ieee30 and 9 on ieee118 on 2 idle cores; --dry-run shows how "
                "many a study needs.")
     st_sub = st.add_subparsers(dest="study", metavar="STUDY", required=True)
     for name, text in HELP.items():

@@ -302,8 +302,8 @@ def add_parsers(sub) -> None:
                     "every round, final/model.pt, curves.png) and ends with the evaluation of "
                     "the trained policy against the baselines on held-out episodes.",
         epilog="The defaults are the paper's: ieee30, 100 rounds, reward-weighted aggregation, "
-               "6 episodes of 48 steps per round (about 8 minutes on 2 cores, 2 worker "
-               "processes). Example: "
+               "6 episodes of 48 steps per round (about 5 minutes on an idle 2-core machine, "
+               "2 worker processes). Example: "
                "brfed train --rounds 20 --out runs/try. Ctrl-C stops after writing nothing "
                "more than the last finished round's checkpoint; --resume continues it. A run "
                "is a function of its configuration and seed: resumed, or with more --envs, "

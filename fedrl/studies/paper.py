@@ -94,6 +94,10 @@ class Settings:
     rounds: int = 100
     episodes: int = 10
     transfer_rounds: int = 10
+    # the MTD amplitude the transfer's fresh head starts at: below the full amplitude that
+    # training starts at, since a head at full amplitude detects at the ceiling whatever
+    # encoder it reads (the transfer would then measure nothing)
+    transfer_init: float = 0.5
     env: dict | None = None          # environment overrides for every run (tests shrink K)
 
     def config(self, preset: str, seed: int, **kw) -> TrainConfig:
@@ -203,19 +207,23 @@ def _smooth(c: np.ndarray, w: int = SMOOTH) -> np.ndarray:
 def _transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings) -> float:
     """Stealthy burst recall of MG ``dst`` acting with the encoder trained in MG ``src``
     (frozen) under a head of its own trained from scratch for ``s.transfer_rounds`` rounds,
-    the other MGs acting with their trained models and not learning. Cached beside ``run``."""
+    starting at MTD amplitude ``s.transfer_init``, the other MGs acting with their trained
+    models and not learning. Cached beside ``run``."""
     import torch
 
     from fedrl.agent.networks import load_encoder_vector
     from fedrl.train.evaluate import evaluate
     from fedrl.train.loop import Trainer
 
-    path = run.folder.root / "transfer" / f"{src}-{dst}-r{s.transfer_rounds}-e{s.episodes}.json"
+    path = run.folder.root / "transfer" / \
+        f"{src}-{dst}-r{s.transfer_rounds}-e{s.episodes}-a{s.transfer_init:g}.json"
     if path.exists():
         return json.loads(path.read_text())["stealthy_burst_recall"]
     final = run.final
+    # mtd_init only shapes the fresh head: every other MG loads its trained model below
     cfg = TrainConfig.from_dict({**final["config"], "mode": "local",
-                                 "rounds": s.transfer_rounds, "envs": store.envs})
+                                 "rounds": s.transfer_rounds, "envs": store.envs,
+                                 "mtd_init": s.transfer_init})
     tr = Trainer(cfg, None, calibration=final["calibration"])
     try:
         for k, c in enumerate(tr.clients):
@@ -818,6 +826,7 @@ def run_study(name: str, store: RunStore, s: Settings, out: str | Path) -> dict:
     payload = {"study": name, "settings": {"presets": list(s.presets), "seeds": s.seeds,
                                            "rounds": s.rounds, "episodes": s.episodes,
                                            "transfer_rounds": s.transfer_rounds,
+                                           "transfer_init": s.transfer_init,
                                            "env": s.env or {}},
                "wall_s": wall, "result": _jsonable(res)}
     (folder / "result.json").write_text(json.dumps(payload, indent=2, default=float))
