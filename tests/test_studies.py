@@ -140,3 +140,26 @@ def test_the_transfer_trains_a_fresh_head_on_the_source_encoder_frozen(store, mo
     monkeypatch.setattr(Trainer, "train", None)              # the cache: nothing trained
     again = paper._transfer(store, run, 0, 1, s)
     assert again == recall or (np.isnan(again) and np.isnan(recall))
+
+
+def test_the_aggregation_probe_sees_the_server_s_uploads_and_changes_nothing(calibration30):
+    """``byzantine --training``'s probe on a real round: every rule's error on the uploads the
+    server aggregated, the attacker's deviation, and the run's own aggregation untouched."""
+    from fedrl.studies.paper import RULES, AggregationProbe
+    from fedrl.train.loop import Trainer
+
+    cfg = TrainConfig(rounds=1, episodes=1, aggregator="fedavg", byzantine=1,
+                      byz_attack="scaled", env={"k_steps": 8})
+    plain, probed = (Trainer(cfg, None, calibration=calibration30) for _ in range(2))
+    probe = AggregationProbe(probed)
+    plain.run_round(0)
+    probed.run_round(0)
+    row = probe.pop_row()
+    assert row["round"] == 0 and set(row["error"]) == set(RULES)
+    # the scaled attacker uploads -10 x its update: about 10 honest norms from the honest mean
+    assert row["deviation"][0] > 5.0
+    assert row["error"]["reward_weighted"] < 0.1 * row["error"]["fedavg"]
+    np.testing.assert_array_equal(plain.global_vec, probed.global_vec)   # FedAvg kept
+    assert probe.pop_row() is None
+    plain.close()
+    probed.close()

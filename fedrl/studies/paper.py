@@ -129,13 +129,13 @@ class AggregationProbe:
 
     def __init__(self, trainer) -> None:
         self.trainer = trainer
-        self.inner = trainer.aggregate
+        self.inner = trainer.server.aggregate          # the in-process server's rule
         n, k = len(trainer.clients), trainer.cfg.byzantine
         self.honest = list(range(n - k))
         self.byz = list(range(n - k, n))
         self.rules = {r: make_aggregator(r, **RULE_PARAMS.get(r, {})) for r in RULES}
         self.row: dict | None = None
-        trainer.aggregate = self
+        trainer.server.aggregate = self
 
     def __call__(self, updates, reports):
         out = self.inner(updates, reports)
