@@ -275,14 +275,13 @@ class Trainer:
                                               env_infos[j], eps[j])
                     actions, pending[j] = {}, []
                     for c in self.clients:
-                        x = c.obs_rms.normalize(obs[j][c.name])[None]
+                        x = c.obs_rms.normalize(obs[j][c.name])
                         cobs = np.stack([c.obs_rms.normalize(obs[j][b])
-                                         for b in self.agents])[None] if central else None
-                        a, logp, v = self._act(c, x, cobs, [gens[j][c.index]])
-                        actions[c.name] = c.action_map.to_env(a[0], coins[j][c.index])
+                                         for b in self.agents]) if central else None
+                        a, logp, v = self._act(c, x, cobs, gens[j][c.index])
+                        actions[c.name] = c.action_map.to_env(a, coins[j][c.index])
                         env_raw[j][c.index].append(np.asarray(obs[j][c.name]))
-                        pending[j].append((c, x[0], a[0], logp[0], v[0],
-                                           None if cobs is None else cobs[0]))
+                        pending[j].append((c, x, a, logp, v, cobs))
                     self.vec.send_step(j, actions)
             for j in range(len(eps)):
                 obs[j] = self._record(self.vec.recv_step(j), pending[j], per_env[j],
@@ -330,23 +329,20 @@ class Trainer:
 
     @staticmethod
     def _act(c: Client, x: np.ndarray, cobs: np.ndarray | None,
-             gens: list[torch.Generator]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Sample every copy's action for client ``c``, one forward pass per copy (a batched
-        pass would round differently from a single one: the number of copies must not change
-        a single bit of the result)."""
-        acts, logps, vals = [], [], []
+             gen: torch.Generator) -> tuple[np.ndarray, float, float]:
+        """Sample client ``c``'s action for one copy's normalised observation ``x`` (and, with
+        the central critic, every MG's, ``cobs``): one forward pass per copy, since a batched
+        pass would round differently and the number of copies must not change a bit of the
+        result. Returns the action, its log-probability and the value."""
         with torch.no_grad():
-            for j, g in enumerate(gens):
-                xt = torch.as_tensor(x[j])[None]
-                h = c.model.encoder(xt)
-                dist = c.model.actor(h)
-                a = sample_action(dist, torch.randn(c.act_dim, generator=g))
-                logps.append(float(dist.log_prob(a).sum(-1)[0]))
-                v = c.model.critic(h) if cobs is None else \
-                    c.model.value(xt, torch.as_tensor(cobs[j])[None])
-                vals.append(float(v[0]))
-                acts.append(a[0].numpy())
-        return np.stack(acts), np.array(logps), np.array(vals)
+            xt = torch.as_tensor(x)[None]
+            h = c.model.encoder(xt)
+            dist = c.model.actor(h)
+            a = sample_action(dist, torch.randn(c.act_dim, generator=gen))
+            logp = float(dist.log_prob(a).sum(-1)[0])
+            v = c.model.critic(h) if cobs is None else \
+                c.model.value(xt, torch.as_tensor(cobs)[None])
+        return a[0].numpy(), logp, float(v[0])
 
     def _client_metrics(self, infos: list[dict]) -> dict:
         m = detection_metrics([x["attack"]["active"] for x in infos],
