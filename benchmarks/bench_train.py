@@ -262,6 +262,10 @@ def main() -> None:
         out["ieee118"] = {"summary": summarise(big), "runs": big}
         speed["ieee118_train_s"] = [r["timing"]["train_s"] for r in big]
         speed["target_ieee118_s"] = 900
+    if args.json and Path(args.json).exists():         # keep the idle-machine timings
+        quiet = json.loads(Path(args.json).read_text()).get("speed", {}).get("quiet_runs")
+        if quiet:
+            speed["quiet_runs"] = quiet
     out["speed"] = speed
     if args.json:
         out["plot"] = plot(out, Path(args.json).with_suffix(".png"))

@@ -40,8 +40,10 @@ from pathlib import Path
 
 import numpy as np
 from scipy.special import expit
+from scipy.stats import chi2 as chi2_law
 
 from detection.errors import CalibrationError, MeasurementError
+from detection.estimation import chi2_threshold
 
 # the shortest clean buffer a detector is calibrated on (its thresholds are quantiles of it)
 MIN_CALIBRATION_STEPS = 20
@@ -49,6 +51,7 @@ MIN_CALIBRATION_STEPS = 20
 PAPER_TESTS = ("magnitude", "mahalanobis", "autoencoder", "cusum")
 ALL_TESTS = PAPER_TESTS + ("chi2", "kalman")
 _LOGIT_001 = float(np.log(99.0))      # sigmoid(-4.595) = 0.01
+_THRESHOLD_FLOOR = 1e-12               # the soft vote's log needs a positive threshold
 
 
 DECISION_FIELDS = ("tau_vote", "solo")   # how frozen votes combine: no recalibration needed
@@ -181,10 +184,17 @@ class MultiStatDetector:
 
     # ------------------------------------------------------------------ calibration
     def calibrate(self, Z: np.ndarray, *, J: np.ndarray | None = None,
-                  nis: np.ndarray | None = None) -> dict[str, float]:
+                  nis: np.ndarray | None = None,
+                  chi2_dof: int | None = None) -> dict[str, float]:
         """Fit ``mu``, the adaptive scale, the autoencoder and every threshold on the clean
         buffer ``Z`` (rows are steps, in time order); ``J`` and ``nis`` are the WLS and
-        Kalman statistics of the same steps when those tests are used. Returns thresholds."""
+        Kalman statistics of the same steps when those tests are used. Returns thresholds.
+
+        ``chi2_dof``: when the WLS model is exact, so that clean ``J`` follows ``chi2(dof)``
+        (the environment's hot-start DC model), the residual test's threshold and median are
+        that law's, not a buffer's: the false-alarm rate is then exactly ``1 - percentile``
+        instead of a draw around it (the 99th point of 200 clean steps lies between the 2nd
+        and 3rd largest, and gave 0.3-3.4 % false alarms per microgrid)."""
         cfg = self.config
         Z = np.asarray(Z, float)
         if Z.ndim != 2 or Z.shape[1] != self.m:
@@ -234,6 +244,12 @@ class MultiStatDetector:
         for name, vals in stats.items():
             self.thresholds[name] = float(np.percentile(vals, cfg.percentile))
             self.medians[name] = float(np.median(vals))
+        if chi2_dof is not None and "chi2" in stats:
+            if not (isinstance(chi2_dof, int | np.integer) and chi2_dof >= 1):
+                raise CalibrationError(f"chi2_dof must be a positive integer, got {chi2_dof!r}")
+            self.thresholds["chi2"] = chi2_threshold(int(chi2_dof),
+                                                     1.0 - cfg.percentile / 100.0)
+            self.medians["chi2"] = float(chi2_law.median(int(chi2_dof)))
         if held_out is not None:
             self.thresholds["autoencoder"] = conformal_quantile(held_out, cfg.percentile / 100)
             self.medians["autoencoder"] = float(np.median(held_out))
@@ -366,7 +382,9 @@ class MultiStatDetector:
         cached = self.__dict__.get("_score_cache")
         if cached is not None and cached[0] == key:
             return cached[1]
-        thr = np.array([self.thresholds[t] for t in cfg.tests], float)
+        # a threshold of 0 (a CUSUM that stayed at 0 on >= 99 % of the clean steps: any
+        # positive sum votes) is floored so that its soft vote matches the hard one
+        thr = np.maximum([self.thresholds[t] for t in cfg.tests], _THRESHOLD_FLOOR)
         med = np.array([self.medians[t] for t in cfg.tests], float)
         width = np.array([np.log(t / m) if t > m > 0 else 1.0 for t, m in zip(thr, med)])
         out = (cfg.tests, tuple(t in cfg.solo for t in cfg.tests), np.log(thr), width)
@@ -378,7 +396,7 @@ class MultiStatDetector:
         cfg = self.config
         probs, quiet_solo = [], 1.0
         for t in cfg.tests:
-            thr, med = self.thresholds[t], self.medians[t]
+            thr, med = max(self.thresholds[t], _THRESHOLD_FLOOR), self.medians[t]
             s = max(stats[t], 1e-300)
             width = np.log(thr / med) if thr > med > 0 else 1.0
             p = float(expit(_LOGIT_001 * (np.log(s) - np.log(thr)) / width))

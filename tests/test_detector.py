@@ -274,3 +274,47 @@ def test_the_vectorised_score_equals_the_test_by_test_reference(solo, tau):
             assert det.score(stats) == pytest.approx(det._score_reference(stats), abs=1e-15)
         stats = dict.fromkeys(stats, 0.0)                   # the 1e-300 floor
         assert det.score(stats) == pytest.approx(det._score_reference(stats), abs=1e-15)
+
+
+def test_an_exact_chi2_law_sets_the_residual_threshold_not_the_buffer():
+    """chi2_dof: the residual test's threshold and median are the law's (a fresh clean step
+    then exceeds it with probability exactly 1 - percentile), whatever the buffer drew;
+    without it they are the buffer's percentile and median."""
+    from scipy.stats import chi2
+
+    rng = np.random.default_rng(5)
+    m, dof = 30, 20
+    Z = 1 + 0.01 * rng.normal(size=(200, m))
+    J = rng.chisquare(dof, 200)
+    cfg = DetectorConfig(tests=("magnitude", "mahalanobis", "chi2"), tau_vote=2,
+                         solo=("chi2",))
+    empirical = MultiStatDetector(m, cfg)
+    empirical.calibrate(Z, J=J)
+    assert empirical.thresholds["chi2"] == pytest.approx(np.percentile(J, 99.0))
+    exact = MultiStatDetector(m, cfg)
+    exact.calibrate(Z, J=J, chi2_dof=dof)
+    assert exact.thresholds["chi2"] == pytest.approx(chi2.ppf(0.99, dof), rel=1e-12)
+    assert exact.medians["chi2"] == pytest.approx(chi2.median(dof), rel=1e-12)
+    assert exact.thresholds["magnitude"] == empirical.thresholds["magnitude"]
+    fresh = rng.chisquare(dof, 200_000)
+    assert np.mean(fresh > exact.thresholds["chi2"]) == pytest.approx(0.01, abs=1.5e-3)
+    for bad in (0, -3, 2.5):
+        with pytest.raises(CalibrationError, match="chi2_dof"):
+            MultiStatDetector(m, cfg).calibrate(Z, J=J, chi2_dof=bad)
+
+
+def test_a_zero_threshold_gives_a_soft_vote_that_matches_the_hard_one():
+    """A CUSUM that stayed at 0 on >= 99 % of the clean buffer has threshold 0 (any positive
+    sum votes): the soft score must follow that vote, not turn into NaN or a constant 1."""
+    rng = np.random.default_rng(3)
+    m = 20
+    det = MultiStatDetector(m, DetectorConfig(tests=("magnitude", "cusum"), tau_vote=1))
+    det.calibrate(1 + 0.01 * rng.normal(size=(200, m)))
+    det.thresholds["cusum"] = 0.0
+    det.medians["cusum"] = 0.0
+    quiet = {"magnitude": 0.0, "cusum": 0.0}
+    loud = {"magnitude": 0.0, "cusum": 0.3}
+    assert det.score(quiet) == pytest.approx(0.0, abs=1e-6)
+    assert det.score(loud) == pytest.approx(1.0, abs=1e-6)
+    for stats in (quiet, loud):
+        assert det.score(stats) == pytest.approx(det._score_reference(stats), abs=1e-15)

@@ -411,3 +411,39 @@ def test_refilled_physics_gives_the_rebuilt_trajectory(preset, calibration30, mo
             assert rew_a[a] == pytest.approx(rew_b[a], rel=1e-9, abs=1e-9)
             assert inf_a[a][0] == inf_b[a][0]
             np.testing.assert_allclose(inf_a[a][1:], inf_b[a][1:], rtol=1e-9, atol=1e-9)
+
+
+def test_the_residual_threshold_is_the_chi2_law_of_the_estimator(env30):
+    """The hot-start DC model makes clean J exactly chi2(m - n): every MG's residual test
+    sits at that law's 99th point, not at a percentile of its 200 warm-up steps."""
+    from detection import chi2_threshold
+    for m in env30.mgs:
+        assert m.detector.thresholds["chi2"] == pytest.approx(
+            chi2_threshold(m.estimator.dof, 0.01), rel=1e-12)
+
+
+def test_warm_up_actions_mix_random_full_amplitude_mtd_and_no_action():
+    """The warm-up's three kinds of step, in the configured fractions: a uniform draw over the
+    box, every D-FACTS device at +-its maximum (nothing else moving), or no action."""
+    from fedrl.env.config import EnvConfig
+    env = make_env("ieee30", seed=0, warmup_random_fraction=0.5, warmup_mtd_fraction=0.25)
+    m = env.mgs[0]
+    sd = m.slices[0]
+    rng = np.random.default_rng(0)
+    kinds = {"random": 0, "mtd": 0, "zero": 0}
+    for _ in range(2000):
+        act = env._warmup_action(m, rng)
+        if not act.any():
+            kinds["zero"] += 1
+        elif np.allclose(np.abs(act[sd]), m.dx_max) and not np.delete(act, np.r_[sd]).any():
+            kinds["mtd"] += 1
+        else:
+            assert np.all(act >= m.low) and np.all(act <= m.high)
+            kinds["random"] += 1
+    cfg = env.config
+    assert kinds["random"] / 2000 == pytest.approx(cfg.warmup_random_fraction, abs=0.04)
+    assert kinds["mtd"] / 2000 == pytest.approx(cfg.warmup_mtd_fraction, abs=0.04)
+    assert kinds["zero"] / 2000 == pytest.approx(0.25, abs=0.04)
+    for fr, fm in ((0.8, 0.3), (-0.1, 0.2), (0.5, 1.2)):
+        with pytest.raises(ValueError, match="warmup_mtd_fraction"):
+            EnvConfig(warmup_random_fraction=fr, warmup_mtd_fraction=fm)

@@ -111,6 +111,11 @@ class EnvConfig:
     detector: DetectorConfig = field(default_factory=default_detector)
     warmup_steps: int | None = None
     warmup_random_fraction: float = 0.75
+    # warm-up steps at full D-FACTS amplitude (random signs, other controls at zero): the
+    # raw-measurement tests then know the flows a maximal moving-target defence produces. Off
+    # by default: 0.2 (random 0.6) cut max_mtd's false alarms from 0.0127 to 0.0109 (3 seeds,
+    # 40 episodes) but made the autoencoder vote on up to 8 % of stealthy steps without MTD
+    warmup_mtd_fraction: float = 0.0
     reward: RewardWeights = field(default_factory=RewardWeights)
     nan_actions: str = "raise"          # or "replace": NaN/Inf become 0 and the step is flagged
     # Clarabel: in the environment the set-points jump every step, which defeats OSQP's warm
@@ -161,6 +166,10 @@ class EnvConfig:
                 isinstance(self.warmup_steps, int) and self.warmup_steps >= MIN_CALIBRATION_STEPS):
             raise ValueError(f"warmup_steps must be an integer >= {MIN_CALIBRATION_STEPS} (the "
                              f"detectors' shortest calibration buffer), got {self.warmup_steps!r}")
+        fr, fm = self.warmup_random_fraction, self.warmup_mtd_fraction
+        if not (0.0 <= fr <= 1.0 and 0.0 <= fm <= 1.0 and fr + fm <= 1.0):
+            raise ValueError("warmup_random_fraction and warmup_mtd_fraction must be in [0, 1] "
+                             f"with a sum <= 1 (the rest are no-MTD steps), got {fr!r} and {fm!r}")
         if self.tie_attack is not None:
             self.tie_attack = tuple(self.tie_attack)
         self.sparse_magnitude = tuple(self.sparse_magnitude)

@@ -348,8 +348,8 @@ class MicrogridClusterEnv(ParallelEnv):
 
     def calibrate(self, steps: int | None = None,
                   progress: Callable[[int, int, str], None] | None = None) -> None:
-        """Algorithm 1's warm-up: clean steps under random (75 %) / zero (25 %) actions, then
-        calibrate each MG's detector on them and freeze its thresholds.
+        """Algorithm 1's warm-up: clean steps under random, full-amplitude MTD and zero
+        actions, then calibrate each MG's detector on them and freeze its thresholds.
 
         ``progress(done, total, what)`` is called after every warm-up step and every
         detector fitted (``total`` = warm-up steps + microgrids), e.g. to drive a progress
@@ -374,9 +374,7 @@ class MicrogridClusterEnv(ParallelEnv):
             if k == 0:
                 for m in self.mgs:
                     m.reset_state()
-            actions = {m.mg.name: rng.uniform(m.low, m.high)
-                       if rng.random() < cfg.warmup_random_fraction else np.zeros(m.low.size)
-                       for m in self.mgs}
+            actions = {m.mg.name: self._warmup_action(m, rng) for m in self.mgs}
             results = self._physics(actions, k, rng, attacks=False, coupled=True)
             for i, (m, res) in enumerate(zip(self.mgs, results)):
                 est, loads = self._estimate(m, res)
@@ -389,11 +387,26 @@ class MicrogridClusterEnv(ParallelEnv):
                 progress(t + 1, total, "warm-up")
         for i, m in enumerate(self.mgs):
             m.detector.calibrate(np.array(buffers[i]), J=np.array(jvals[i]),
-                                 nis=np.array(nis[i]) if m.kalman is not None else None)
+                                 nis=np.array(nis[i]) if m.kalman is not None else None,
+                                 chi2_dof=m.estimator.dof)
             m.reset_state()
             if progress is not None:
                 progress(n + i + 1, total, f"detector {m.mg.name}")
         self.calibrated = True
+
+    def _warmup_action(self, m: _MG, rng: np.random.Generator) -> np.ndarray:
+        """One MG's warm-up action: uniform over its box, or every D-FACTS device at full
+        amplitude with a random sign (the rest at zero), or no action at all, with the
+        configured fractions."""
+        cfg = self.config
+        coin = rng.random()
+        if coin < cfg.warmup_random_fraction:
+            return rng.uniform(m.low, m.high)
+        act = np.zeros(m.low.size)
+        if coin < cfg.warmup_random_fraction + cfg.warmup_mtd_fraction:
+            sd = m.slices[0]
+            act[sd] = np.where(rng.random(m.dx_max.size) < 0.5, -m.dx_max, m.dx_max)
+        return act
 
     def calibration_state(self) -> dict:
         """The frozen detector state of every MG (JSON-serialisable)."""
