@@ -71,7 +71,7 @@ def test_scheduled_options_are_checked():
         TrainConfig(env={"ties": "scheduled"})
     with pytest.raises(ConfigError, match="tie_block"):
         TrainConfig(tie_block=0)
-    # coupled configurations keep the keys of runs from before the tie modes
+    # a coupled run does not use the tie schedule's settings: they do not change its key
     assert TrainConfig().key() == TrainConfig(tie_scale=0.9).key() != _cfg().key()
 
 

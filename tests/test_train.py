@@ -147,7 +147,7 @@ def test_more_environment_copies_change_the_speed_not_the_result(calibration30):
     two.close()
 
 
-def test_config_validation_names_the_field():
+def test_config_validation_names_the_field(monkeypatch):
     with pytest.raises(ConfigError, match="rounds"):
         TrainConfig(rounds=0)
     with pytest.raises(ConfigError, match="dp-sigma"):
@@ -165,10 +165,17 @@ def test_config_validation_names_the_field():
         TrainConfig(mtd_dist="tanh")
     with pytest.raises(ConfigError, match="amplitude"):
         TrainConfig(mtd_dist="beta", mtd_action="setpoint")
-    # the Beta amplitude is a new key; a Gaussian one keeps the keys of the runs before it
-    # (the defaults until the amplitude started at the bound)
     assert TrainConfig(mtd_dist="beta").key() != TrainConfig().key()
-    assert TrainConfig(mtd_init=0.5, log_std_dfacts=0.0).key() == "a10770d6e245f8b8"
+    # the key covers the environment's resolved settings: a default spelled out is the same
+    # run, a changed one (or a new RUN_VERSION, for a change of the code) is not
+    from fedrl.env import EnvConfig
+    from fedrl.train import config as train_config
+    same = TrainConfig(env={"warmup_mtd_fraction": EnvConfig.warmup_mtd_fraction})
+    assert same.key() == TrainConfig().key()
+    assert TrainConfig(env={"warmup_mtd_fraction": 0.0}).key() != TrainConfig().key()
+    before = TrainConfig().key()
+    monkeypatch.setattr(train_config, "RUN_VERSION", train_config.RUN_VERSION + 1)
+    assert TrainConfig().key() != before
 
 
 def test_a_beta_amplitude_run_trains_and_its_deployed_amplitude_is_the_mode(calibration30):

@@ -110,12 +110,15 @@ class EnvConfig:
     sigma: float | None = None
     detector: DetectorConfig = field(default_factory=default_detector)
     warmup_steps: int | None = None
-    warmup_random_fraction: float = 0.75
+    warmup_random_fraction: float = 0.6
     # warm-up steps at full D-FACTS amplitude (random signs, other controls at zero): the
-    # raw-measurement tests then know the flows a maximal moving-target defence produces. Off
-    # by default: 0.2 (random 0.6) cut max_mtd's false alarms from 0.0127 to 0.0109 (3 seeds,
-    # 40 episodes) but made the autoencoder vote on up to 8 % of stealthy steps without MTD
-    warmup_mtd_fraction: float = 0.0
+    # raw-measurement tests then know the flows a maximal moving-target defence produces, which
+    # uniform draws (10 % amplitude on average) never reach together. The rest of the warm-up
+    # (0.2) takes no action. Against the paper's random 0.75 / zero 0.25 it cut the trained
+    # defender's false alarms from 0.0225 to 0.0133 (seed 1, 40 episodes; max_mtd's 0.0127 ->
+    # 0.0109 over 3 seeds), at the price of the autoencoder voting on 4-8 % instead of 2-4 % of
+    # the stealthy steps without MTD (the flag, which needs two votes, is unchanged)
+    warmup_mtd_fraction: float = 0.2
     reward: RewardWeights = field(default_factory=RewardWeights)
     nan_actions: str = "raise"          # or "replace": NaN/Inf become 0 and the step is flagged
     # Clarabel: in the environment the set-points jump every step, which defeats OSQP's warm

@@ -47,7 +47,8 @@ environment that steps one MG alone (``EnvConfig.agents``, what a federated clie
 one that steps all of them give that MG the same steps bit for bit.
 
 The detector is calibrated by Algorithm 1's warm-up (200 steps on the 30-bus cluster, 280 on the
-118-bus one; random-uniform actions 75 % of the time, zero 25 %; no attacks), then frozen; its
+118-bus one; random-uniform actions 60 % of the time, every D-FACTS device at full amplitude 20 %,
+no action 20 %; no attacks), then frozen; its
 state is saved with :meth:`MicrogridClusterEnv.calibration_state` and restored through
 ``make_env(calibration=...)``.
 """

@@ -27,6 +27,10 @@ MTD_DISTS = ("gaussian", "beta")
 RULES = ("fedavg", "median", "trimmed_mean", "krum", "reward_weighted")
 BYZ_ATTACKS = ("scaled", "gaussian", "sign_flip", "alie", "ipm", "score_lying", "label_flip")
 PRESETS = ("ieee30", "ieee118")
+# bumped when the code changes what a run of the same configuration gives, so that stored runs
+# (``brfed study --root``) are trained again instead of reused: 2 = the residual test at its
+# exact chi-squared law and the full-amplitude MTD warm-up steps
+RUN_VERSION = 2
 
 
 class ConfigError(ValueError):
@@ -165,16 +169,24 @@ class TrainConfig:
 
     def key(self) -> str:
         """A hash of everything that changes the result (not ``envs`` or ``torch_threads``,
-        which change only the speed): studies reuse finished runs by it."""
+        which change only the speed): studies reuse finished runs by it. It covers the
+        environment's resolved settings, defaults included, and :data:`RUN_VERSION`: a run
+        made before a default or the code's result changed is not reused as a current one."""
+        from fedrl.env import EnvConfig
+
         d = self.to_dict()
         for k in ("envs", "torch_threads"):
             d.pop(k)
-        if d["ties"] == "coupled":              # the keys of runs from before tie modes
-            for k in ("ties", "tie_scale", "tie_block"):
+        if d["ties"] == "coupled":              # the schedule's settings are unused then
+            for k in ("tie_scale", "tie_block"):
                 d.pop(k)
-        if d["mtd_dist"] == "gaussian":         # ... and before the Beta amplitude
-            d.pop("mtd_dist")
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+        env = asdict(EnvConfig(preset=self.preset, seed=self.seed, **self.env))
+        for k in ("preset", "seed", "calibration"):
+            env.pop(k)
+        d["env"] = env                          # resolved: a default spelled out is no change
+        d["run_version"] = RUN_VERSION
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()
+                              ).hexdigest()[:16]
 
     def client_names(self) -> list[str]:
         return [f"mg_{i + 1}" for i in range(4)]
