@@ -123,7 +123,10 @@ def test_the_transfer_trains_a_fresh_head_on_the_source_encoder_frozen(store, mo
         return out
 
     monkeypatch.setattr(Trainer, "train", spy)
+    reported = []
+    monkeypatch.setattr(store, "progress", lambda what, n: reported.append((what, n)))
     recall = paper._transfer(store, run, 0, 1, s)
+    assert reported.count(("transfer", 1)) == 1           # the study's bar advances
     assert np.isnan(recall) or 0.0 <= recall <= 1.0     # NaN: the episode held no burst
     # the fresh head's mean amplitude is the study's (the policy mean's bias; a zero
     # observation adds only the head's small initial weights)
@@ -140,6 +143,7 @@ def test_the_transfer_trains_a_fresh_head_on_the_source_encoder_frozen(store, mo
     monkeypatch.setattr(Trainer, "train", None)              # the cache: nothing trained
     again = paper._transfer(store, run, 0, 1, s)
     assert again == recall or (np.isnan(again) and np.isnan(recall))
+    assert reported.count(("transfer", 1)) == 1           # a cached one trains nothing
 
 
 def test_the_aggregation_probe_sees_the_server_s_uploads_and_changes_nothing(calibration30):

@@ -99,14 +99,17 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
         return EXIT_OK
     bar = tqdm(total=sum(c.rounds for c in missing), desc=f"study {args.study}",
                unit="round", file=sys.stderr, disable=args.quiet, dynamic_ncols=True)
-    evals = [0]
+    done = {"policy": 0, "transfer": 0}
 
     def progress(what: str, n: int) -> None:
         if what == "round":
             bar.update(n)
-        else:
-            evals[0] += n
-            bar.set_postfix_str(f"{evals[0]} policies evaluated", refresh=True)
+            return
+        done[what] = done.get(what, 0) + n
+        parts = [f"{done['policy']} policies evaluated"]
+        if done["transfer"]:
+            parts.append(f"{done['transfer']} transfers trained")
+        bar.set_postfix_str(", ".join(parts), refresh=True)
     store.progress = progress
     try:
         payload = run_study(args.study, store, s, root)

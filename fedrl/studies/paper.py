@@ -248,6 +248,8 @@ def _transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings) 
     recall = float(ev["policies"]["trained"]["per_mg"][name]["stealthy_burst_recall"])
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"src": src, "dst": dst, "stealthy_burst_recall": recall}))
+    if store.progress is not None:         # about 20 s each: the bar shows they advance
+        store.progress("transfer", 1)
     return recall
 
 
