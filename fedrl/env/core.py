@@ -168,6 +168,11 @@ class _MG:
                             float(levels.max()) / self.mean_load)
         self.reset_state()
 
+    def full_mtd(self, rng: np.random.Generator) -> np.ndarray:
+        """Every D-FACTS device at its largest amplitude with a random sign: the maximal
+        moving-target defence (the ``max_mtd`` policy, the warm-up's MTD steps)."""
+        return np.where(rng.random(self.dx_max.size) < 0.5, -self.dx_max, self.dx_max)
+
     def reset_state(self) -> None:
         """A new episode: batteries at half charge (Algorithm 1), connected, no burst, no
         detector memory, the attacker's view of the D-FACTS history at the base, and the
@@ -405,8 +410,7 @@ class MicrogridClusterEnv(ParallelEnv):
             return rng.uniform(m.low, m.high)
         act = np.zeros(m.low.size)
         if coin < cfg.warmup_random_fraction + cfg.warmup_mtd_fraction:
-            sd = m.slices[0]
-            act[sd] = np.where(rng.random(m.dx_max.size) < 0.5, -m.dx_max, m.dx_max)
+            act[m.slices[0]] = m.full_mtd(rng)
         return act
 
     def calibration_state(self) -> dict:

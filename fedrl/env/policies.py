@@ -37,11 +37,6 @@ def _zeros(env) -> dict:
     return {a: np.zeros(env.action_space(a).shape) for a in env.agents}
 
 
-def _mtd(env, mg, rng: np.random.Generator) -> np.ndarray:
-    """Maximal D-FACTS set-points with random signs for one MG."""
-    return np.where(rng.random(mg.dx_max.size) < 0.5, -mg.dx_max, mg.dx_max)
-
-
 def make_policy(name: str, seed: int = 0, *, eta_mtd: float = 0.2,
                 eta_iso: float = 0.5) -> Policy:
     """The scripted policy ``name`` (see the module docstring)."""
@@ -65,7 +60,7 @@ def make_policy(name: str, seed: int = 0, *, eta_mtd: float = 0.2,
             eta = float(infos.get(a, {}).get("detector", {}).get("score", 0.0))
             if name in ("max_mtd", "oracle_island_mtd") or (name == "eta_rule"
                                                              and eta > eta_mtd):
-                acts[a][sd] = _mtd(env, m, rng)
+                acts[a][sd] = m.full_mtd(rng)
             if ((name.startswith("oracle") and preview[a]) or name == "island_always"
                     or (name == "eta_rule" and eta > eta_iso)):
                 acts[a][ia] = 1.0
