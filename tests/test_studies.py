@@ -167,3 +167,66 @@ def test_the_aggregation_probe_sees_the_server_s_uploads_and_changes_nothing(cal
     assert probe.pop_row() is None
     plain.close()
     probed.close()
+
+
+def test_a_store_lock_held_by_another_process_is_waited_for(tmp_path):
+    """``exclusive`` across processes: a lock another process holds makes this one wait (and
+    say so once), and is free again the moment that process ends."""
+    import subprocess
+    import sys
+    import time
+
+    from fedrl.studies.runs import exclusive
+
+    lock = tmp_path / "locks" / "x.lock"
+    ready = tmp_path / "ready"
+    code = ("import sys, time, pathlib\n"
+            "from fedrl.studies.runs import exclusive\n"
+            "with exclusive(pathlib.Path(sys.argv[1])):\n"
+            "    pathlib.Path(sys.argv[2]).touch()\n"
+            "    time.sleep(1.0)\n")
+    child = subprocess.Popen([sys.executable, "-c", code, str(lock), str(ready)])
+    try:
+        deadline = time.monotonic() + 60
+        while not ready.exists():
+            assert child.poll() is None and time.monotonic() < deadline
+            time.sleep(0.02)
+        waited = []
+        t0 = time.monotonic()
+        with exclusive(lock, lambda: waited.append(time.monotonic())):
+            held_until = time.monotonic()
+            assert child.poll() is not None or held_until - t0 > 0.2
+        assert len(waited) == 1
+        with exclusive(lock, lambda: waited.append(0.0)):     # free now: no wait
+            pass
+        assert len(waited) == 1
+    finally:
+        child.wait(timeout=60)
+
+
+def test_a_run_another_process_is_training_is_waited_for_and_reused(store):
+    """Two studies on one store: the second asks for a run while the first holds its lock
+    and trains it; the second waits, says so, counts the run's rounds as done and returns
+    the first one's run instead of training the same folder again."""
+    import threading
+
+    cfg = TrainConfig.from_dict({**TINY.config("ieee30", 0).to_dict(), "envs": store.envs})
+    folder = store.folder(cfg)
+    notes, rounds = [], []
+    waiting = threading.Event()
+    second = RunStore(store.root, progress=lambda what, n: rounds.append((what, n)),
+                      notify=lambda msg: (notes.append(msg), waiting.set()))
+    got = {}
+    with store.locked(folder.root):          # the first study holds the run
+        worker = threading.Thread(target=lambda: got.setdefault("run", second.run(cfg)))
+        worker.start()
+        assert waiting.wait(60), "the second store did not wait for the lock"
+        assert not store.is_finished(cfg) and worker.is_alive()
+        first = store._train(cfg, folder, None)            # ... and trains it meanwhile
+        stamp = (folder.final / "model.pt").stat().st_mtime_ns
+    worker.join(60)
+    assert not worker.is_alive()
+    assert len(notes) == 1 and folder.root.name in notes[0]
+    assert rounds == [("round", cfg.rounds)]
+    assert got["run"].metrics == first.metrics
+    assert (folder.final / "model.pt").stat().st_mtime_ns == stamp     # not trained again

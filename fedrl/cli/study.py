@@ -111,6 +111,7 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
             parts.append(f"{done['transfer']} transfers trained")
         bar.set_postfix_str(", ".join(parts), refresh=True)
     store.progress = progress
+    store.notify = lambda msg: bar.write(f"brfed study: {msg}", file=sys.stderr)
     try:
         payload = run_study(args.study, store, s, root)
     except KeyboardInterrupt:

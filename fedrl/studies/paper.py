@@ -33,6 +33,7 @@ from fedrl.federation.aggregation import make_aggregator
 from fedrl.studies.report import Table, mean_std
 from fedrl.studies.runs import RunStore, StoredRun
 from fedrl.train.config import RULES, TrainConfig
+from fedrl.train.runfolder import atomic_write_text
 
 # --------------------------------------------------------------------------- the paper
 PAPER = {
@@ -209,16 +210,25 @@ def _transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings) 
     (frozen) under a head of its own trained from scratch for ``s.transfer_rounds`` rounds,
     starting at MTD amplitude ``s.transfer_init``, the other MGs acting with their trained
     models and not learning. Cached beside ``run``."""
+    path = run.folder.root / "transfer" / \
+        f"{src}-{dst}-r{s.transfer_rounds}-e{s.episodes}-a{s.transfer_init:g}.json"
+    if path.exists():
+        return json.loads(path.read_text())["stealthy_burst_recall"]
+    with store.locked(path):
+        if path.exists():                        # another process made it meanwhile
+            return json.loads(path.read_text())["stealthy_burst_recall"]
+        return _train_transfer(store, run, src, dst, s, path)
+
+
+def _train_transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings,
+                    path: Path) -> float:
+    """:func:`_transfer`'s training and evaluation, written to ``path`` (lock held)."""
     import torch
 
     from fedrl.agent.networks import load_encoder_vector
     from fedrl.train.evaluate import evaluate
     from fedrl.train.loop import Trainer
 
-    path = run.folder.root / "transfer" / \
-        f"{src}-{dst}-r{s.transfer_rounds}-e{s.episodes}-a{s.transfer_init:g}.json"
-    if path.exists():
-        return json.loads(path.read_text())["stealthy_burst_recall"]
     final = run.final
     # mtd_init only shapes the fresh head: every other MG loads its trained model below
     cfg = TrainConfig.from_dict({**final["config"], "mode": "local",
@@ -247,7 +257,8 @@ def _transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings) 
     name = state["agents"][dst]
     recall = float(ev["policies"]["trained"]["per_mg"][name]["stealthy_burst_recall"])
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"src": src, "dst": dst, "stealthy_burst_recall": recall}))
+    atomic_write_text(path, json.dumps({"src": src, "dst": dst,
+                                        "stealthy_burst_recall": recall}))
     if store.progress is not None:         # about 20 s each: the bar shows they advance
         store.progress("transfer", 1)
     return recall

@@ -8,14 +8,20 @@ run is trained once and shared by every study that needs it. Evaluations are cac
 run, keyed by their own settings. Detector calibrations are cached per (preset, seed,
 environment options): calibrating is the slow part of a first reset, and runs that differ only
 in the learner share it.
+
+Several processes may share one store (two studies at once on one ``ROOT``): whatever a store
+trains, evaluates or caches is made under an exclusive lock (``ROOT/locks/``; POSIX ``flock``,
+released by the system if the process dies), so a second process asking for a run another is
+training waits for it and then reuses it, instead of training the same folder at the same time.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +31,35 @@ from fedrl.train.runfolder import RunFolder, RunFolderError, atomic_write_text
 # bumped when evaluation results gain or change a field: older cached evaluations are redone
 EVAL_VERSION = 3          # 3: islanding figures of no events are NaN, not 0
 Progress = Callable[[str, int], None]       # (what, units done since the last call)
+Notify = Callable[[str], None]              # a one-line message for the user
+
+
+@contextlib.contextmanager
+def exclusive(lock: Path, on_wait: Callable[[], None] | None = None) -> Iterator[None]:
+    """Hold an exclusive lock on the file ``lock`` (created if missing) for the block.
+
+    Another holder of the same lock, in another process or through another open file in this
+    one, makes this wait; ``on_wait`` is called once before waiting. ``flock`` locks end with
+    the process that holds them, so a killed process never leaves a stale lock. Without
+    ``fcntl`` (Windows) the block runs unlocked.
+    """
+    try:
+        import fcntl
+    except ImportError:                  # pragma: no cover - not on POSIX
+        yield
+        return
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if on_wait is not None:
+                on_wait()
+            fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _jsonable(obj):
@@ -64,10 +99,22 @@ class RunStore:
     """Runs and evaluations under ``root``, reused by configuration (see the module doc)."""
 
     def __init__(self, root: str | Path, *, envs: int = 1,
-                 progress: Progress | None = None) -> None:
+                 progress: Progress | None = None, notify: Notify | None = None) -> None:
         self.root = Path(root)
         self.envs = envs
         self.progress = progress
+        self.notify = notify
+
+    def locked(self, path: Path) -> contextlib.AbstractContextManager[None]:
+        """The store's exclusive lock for making ``path`` (a run folder or a cached file
+        under the root): :func:`exclusive` on ``ROOT/locks/<path relative to the root>``."""
+        rel = Path(path).resolve().relative_to(self.root.resolve())
+        lock = self.root / "locks" / ("__".join(rel.parts) + ".lock")
+
+        def waiting() -> None:
+            if self.notify is not None:
+                self.notify(f"waiting for another process making {rel}")
+        return exclusive(lock, waiting)
 
     # ------------------------------------------------------------------ paths
     def folder(self, cfg: TrainConfig) -> RunFolder:
@@ -82,12 +129,15 @@ class RunStore:
             f"{cfg.preset}-s{cfg.seed}-{_hash(cfg.env)}.json"
         if path.exists():
             return json.loads(path.read_text())
-        from fedrl.env import make_env
-        env = make_env(cfg.preset, seed=cfg.seed, **cfg.env)
-        env.reset(seed=cfg.seed)
-        state = env.calibration_state()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(path, json.dumps(state))
+        with self.locked(path):
+            if path.exists():                    # another process calibrated meanwhile
+                return json.loads(path.read_text())
+            from fedrl.env import make_env
+            env = make_env(cfg.preset, seed=cfg.seed, **cfg.env)
+            env.reset(seed=cfg.seed)
+            state = env.calibration_state()
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(path, json.dumps(state))
         return state
 
     # ------------------------------------------------------------------ runs
@@ -97,13 +147,23 @@ class RunStore:
         ``recorders``: ``{name: fn(trainer) -> hook}`` installed on a run that trains here;
         each ``hook(round, ...)`` row it returns is appended to ``name.jsonl`` (see
         :func:`fedrl.studies.paper.aggregation_probe`). A finished run is never retrained for
-        a recorder it lacks: ask for it before the run exists, or delete the run."""
-        from fedrl.train.loop import Trainer
-
+        a recorder it lacks: ask for it before the run exists, or delete the run. A run
+        another process is training is waited for and reused (module docstring)."""
         cfg = TrainConfig.from_dict({**cfg.to_dict(), "envs": self.envs})
         run = self.folder(cfg)
         if self.is_finished(cfg):
             return StoredRun(run, cfg, run.read_metrics())
+        with self.locked(run.root):
+            if self.is_finished(cfg):            # another process trained it meanwhile
+                if self.progress is not None:
+                    self.progress("round", cfg.rounds)
+                return StoredRun(run, cfg, run.read_metrics())
+            return self._train(cfg, run, recorders)
+
+    def _train(self, cfg: TrainConfig, run: RunFolder, recorders: dict | None) -> StoredRun:
+        """Resume or start ``cfg``'s run in ``run`` and train it to the end (lock held)."""
+        from fedrl.train.loop import Trainer
+
         start, state = 0, None
         if run.config_path.exists():
             stored = TrainConfig.from_dict(run.read_config()["train"])
@@ -165,11 +225,15 @@ class RunStore:
         path = run.folder.root / "evaluations" / f"{_hash(spec)}.json"
         if path.exists():
             return json.loads(path.read_text())["result"]
-        result = evaluate(run.final, episodes=episodes, seed=seed, baselines=baselines,
-                          trained=trained, env_overrides=env_overrides,
-                          recalibrate=recalibrate,
-                          progress=(lambda _: self.progress("policy", 1))
-                          if self.progress is not None else None)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(path, json.dumps({"spec": spec, "result": result}, default=_jsonable))
+        with self.locked(path):
+            if path.exists():                    # another process evaluated it meanwhile
+                return json.loads(path.read_text())["result"]
+            result = evaluate(run.final, episodes=episodes, seed=seed, baselines=baselines,
+                              trained=trained, env_overrides=env_overrides,
+                              recalibrate=recalibrate,
+                              progress=(lambda _: self.progress("policy", 1))
+                              if self.progress is not None else None)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(path, json.dumps({"spec": spec, "result": result},
+                                               default=_jsonable))
         return result
