@@ -33,7 +33,6 @@ from fedrl.federation.aggregation import make_aggregator
 from fedrl.studies.report import Table, mean_std
 from fedrl.studies.runs import RunStore, StoredRun
 from fedrl.train.config import RULES, TrainConfig
-from fedrl.train.runfolder import atomic_write_text
 
 # --------------------------------------------------------------------------- the paper
 PAPER = {
@@ -212,17 +211,12 @@ def _transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings) 
     models and not learning. Cached beside ``run``."""
     path = run.folder.root / "transfer" / \
         f"{src}-{dst}-r{s.transfer_rounds}-e{s.episodes}-a{s.transfer_init:g}.json"
-    if path.exists():
-        return json.loads(path.read_text())["stealthy_burst_recall"]
-    with store.locked(path):
-        if path.exists():                        # another process made it meanwhile
-            return json.loads(path.read_text())["stealthy_burst_recall"]
-        return _train_transfer(store, run, src, dst, s, path)
+    made = store.cached_json(path, lambda: _train_transfer(store, run, src, dst, s))
+    return made["stealthy_burst_recall"]
 
 
-def _train_transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings,
-                    path: Path) -> float:
-    """:func:`_transfer`'s training and evaluation, written to ``path`` (lock held)."""
+def _train_transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings) -> dict:
+    """:func:`_transfer`'s training and evaluation (the store's lock held)."""
     import torch
 
     from fedrl.agent.networks import load_encoder_vector
@@ -256,12 +250,9 @@ def _train_transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Sett
     ev = evaluate(state, episodes=s.episodes, baselines=(), trained=("trained",))
     name = state["agents"][dst]
     recall = float(ev["policies"]["trained"]["per_mg"][name]["stealthy_burst_recall"])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps({"src": src, "dst": dst,
-                                        "stealthy_burst_recall": recall}))
     if store.progress is not None:         # about 20 s each: the bar shows they advance
         store.progress("transfer", 1)
-    return recall
+    return {"src": src, "dst": dst, "stealthy_burst_recall": recall}
 
 
 def _transfer_drop(store: RunStore, run: StoredRun, s: Settings) -> float:

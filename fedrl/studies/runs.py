@@ -116,6 +116,20 @@ class RunStore:
                 self.notify(f"waiting for another process making {rel}")
         return exclusive(lock, waiting)
 
+    def cached_json(self, path: Path, make: Callable[[], dict]) -> dict:
+        """The JSON object cached at ``path``, or ``make()``'s, written there atomically under
+        the store's lock (a process that finds the lock taken waits and reads what the other
+        one wrote)."""
+        if path.exists():
+            return json.loads(path.read_text())
+        with self.locked(path):
+            if path.exists():                    # another process made it meanwhile
+                return json.loads(path.read_text())
+            obj = make()
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(path, json.dumps(obj, default=_jsonable))
+        return obj
+
     # ------------------------------------------------------------------ paths
     def folder(self, cfg: TrainConfig) -> RunFolder:
         name = f"{cfg.preset}-{cfg.mode}-{cfg.aggregator}-s{cfg.seed}-{cfg.key()}"
@@ -127,18 +141,13 @@ class RunStore:
     def _calibration(self, cfg: TrainConfig) -> dict:
         path = self.root / "calibrations" / \
             f"{cfg.preset}-s{cfg.seed}-{_hash(cfg.env)}.json"
-        if path.exists():
-            return json.loads(path.read_text())
-        with self.locked(path):
-            if path.exists():                    # another process calibrated meanwhile
-                return json.loads(path.read_text())
+
+        def calibrate() -> dict:
             from fedrl.env import make_env
             env = make_env(cfg.preset, seed=cfg.seed, **cfg.env)
             env.reset(seed=cfg.seed)
-            state = env.calibration_state()
-            path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(path, json.dumps(state))
-        return state
+            return env.calibration_state()
+        return self.cached_json(path, calibrate)
 
     # ------------------------------------------------------------------ runs
     def run(self, cfg: TrainConfig, *, recorders: dict | None = None) -> StoredRun:
@@ -223,17 +232,12 @@ class RunStore:
                 "trained": list(trained), "env": env_overrides or {},
                 "recalibrate": recalibrate}
         path = run.folder.root / "evaluations" / f"{_hash(spec)}.json"
-        if path.exists():
-            return json.loads(path.read_text())["result"]
-        with self.locked(path):
-            if path.exists():                    # another process evaluated it meanwhile
-                return json.loads(path.read_text())["result"]
+
+        def run_evaluation() -> dict:
             result = evaluate(run.final, episodes=episodes, seed=seed, baselines=baselines,
                               trained=trained, env_overrides=env_overrides,
                               recalibrate=recalibrate,
                               progress=(lambda _: self.progress("policy", 1))
                               if self.progress is not None else None)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(path, json.dumps({"spec": spec, "result": result},
-                                               default=_jsonable))
-        return result
+            return {"spec": spec, "result": result}
+        return self.cached_json(path, run_evaluation)["result"]
