@@ -360,6 +360,7 @@ def test_simulate_refuses_an_unwritable_plot_before_calibrating(capsys, tmp_path
     # a full-rank gain matrix that cannot be factorised: not "buses  are not determined"
     (["audit", "case30", "--dfacts", "10=-0.9999999999"], "numerically singular"),
     (["audit", "case30", "--sigma", "1e-300"], "the weights 1/sigma^2 overflow"),
+    (["study", "detection", "--jobs", "0"], "--jobs must be >= 1"),
 ])
 def test_bad_input_is_one_line_naming_the_option_and_nothing_is_written(capsys, argv, words):
     code, out, err = run(capsys, *argv)

@@ -230,3 +230,41 @@ def test_a_run_another_process_is_training_is_waited_for_and_reused(store):
     assert rounds == [("round", cfg.rounds)]
     assert got["run"].metrics == first.metrics
     assert (folder.final / "model.pt").stat().st_mtime_ns == stamp     # not trained again
+
+
+TIMING = {"wall_s", "env_s", "learn_s", "env_steps_per_s"}
+
+
+def _rows(run) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in run.metrics]
+
+
+def test_runs_trained_side_by_side_in_worker_processes_equal_the_serial_ones(store, tmp_path,
+                                                                          calibration30):
+    """``--jobs 2``: fl-vs-local's two runs trained at once, each in a worker process, give
+    the very metrics the serial path gives, every round is counted once, and the study then
+    finds them finished; a run that fails in a worker is named in the error."""
+    from dataclasses import replace
+
+    from fedrl.studies.parallel import StudyRunError, train_runs
+
+    s = replace(TINY, rounds=2)
+    configs = plan("fl-vs-local", s)
+    rounds = []
+    trained = train_runs(store, configs, jobs=2, progress=lambda what, n: rounds.append(n))
+    assert sorted(trained) == sorted(store.folder(c).root.name for c in configs)
+    assert sum(rounds) == sum(c.rounds for c in configs)
+    assert all(store.is_finished(c) for c in configs)
+    assert train_runs(store, configs, jobs=2) == []                 # nothing left to train
+    serial = RunStore(tmp_path / "serial")
+    cal = serial.root / "calibrations" / f"ieee30-s0-{_hash(TINY.env)}.json"
+    cal.parent.mkdir(parents=True)
+    cal.write_text(json.dumps(calibration30))
+    for c in configs:
+        assert _rows(serial.run(c)) == _rows(store.run(c))
+    bad = replace(TINY, rounds=3).config("ieee30", 0, mode="local")
+    folder = store.folder(bad)
+    folder.root.mkdir(parents=True)
+    folder.write_config(TrainConfig.from_dict({**bad.to_dict(), "rounds": 7}).to_dict(), {})
+    with pytest.raises(StudyRunError, match=f"{folder.root.name}: .*another configuration"):
+        train_runs(store, [bad], jobs=2)

@@ -9,6 +9,7 @@ import os
 import sys
 
 from fedrl.cli.common import (
+    EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_OK,
     InputError,
@@ -59,7 +60,8 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from fedrl.cli.train import auto_envs
-    from fedrl.studies.paper import plan, run_study
+    from fedrl.studies.paper import plan, probed_keys, run_study
+    from fedrl.studies.parallel import StudyRunError, train_runs
     from fedrl.studies.runs import RunStore
 
     if args.study == "byzantine":
@@ -69,6 +71,8 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
             return cmd_study(args)
         args.seeds = 3 if args.seeds is None else args.seeds
     s = _settings(args)
+    if args.jobs < 1:
+        raise InputError(f"--jobs must be >= 1, got {args.jobs}")
     if args.study == "byzantine" and args.json:
         check_writable(args.json, "--json")          # before the training runs, not after
     root = args.root
@@ -78,7 +82,9 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
         raise InputError(f"--root {root}: {exc.strerror}") from None
     if not os.access(root, os.W_OK):
         raise InputError(f"--root {root}: not writable")
-    envs = args.envs if args.envs is not None else auto_envs(6)
+    # the default splits the cores between the runs training side by side
+    envs = args.envs if args.envs is not None else (
+        auto_envs(6) if args.jobs == 1 else max(1, (os.cpu_count() or 1) // args.jobs))
     if envs < 1:
         raise InputError(f"--envs must be >= 1, got {envs}")
     store = RunStore(root, envs=envs)
@@ -113,7 +119,14 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
     store.progress = progress
     store.notify = lambda msg: bar.write(f"brfed study: {msg}", file=sys.stderr)
     try:
+        if args.jobs > 1 and missing:
+            train_runs(store, missing, jobs=args.jobs, probed=probed_keys(args.study, s),
+                       progress=progress, notify=store.notify)
         payload = run_study(args.study, store, s, root)
+    except StudyRunError as exc:
+        bar.close()
+        print(f"brfed study: a run failed: {exc}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         bar.close()
         print(f"brfed study: interrupted; finished rounds are checkpointed under {root}/runs "
@@ -162,7 +175,13 @@ def _common(p: argparse.ArgumentParser, byzantine: bool = False) -> None:
     p.add_argument("--root", default="studies",
                    help="where runs (ROOT/runs) and study outputs (ROOT/STUDY) go (studies)")
     p.add_argument("--envs", type=int, default=None,
-                   help="worker processes per training run (2 on 2+ cores)")
+                   help="worker processes per training run (with --jobs 1: 2 on 2+ cores; "
+                        "else the cores divided by --jobs)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="training runs side by side, each in its own process (1): the "
+                        "study's unfinished runs are trained first, N at a time, then the "
+                        "study evaluates them; the cross-MG transfers and the evaluations "
+                        "stay serial")
     p.add_argument("--dry-run", action="store_true", dest="dry_run",
                    help="list the runs the study needs and which are already finished")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -162,6 +162,21 @@ class AggregationProbe:
 
 
 # --------------------------------------------------------------------------- plans
+def _attack_config(s: Settings, preset: str, seed: int, attack: str) -> TrainConfig:
+    """The Byzantine study's run with one ``attack`` client under the default rule: the run
+    that trains with the :class:`AggregationProbe` installed."""
+    return s.config(preset, seed, byzantine=1, byz_attack=attack)
+
+
+def probed_keys(study: str, s: Settings) -> set[str]:
+    """The keys of the runs of ``study`` that train with the aggregation probe (a worker
+    process training them ahead of the study must install it: it records every round)."""
+    if study != "byzantine":
+        return set()
+    return {_attack_config(s, p, seed, a).key() for p in s.presets for seed in range(s.seeds)
+            for a in ATTACKS}
+
+
 def plan(study: str, s: Settings) -> list[TrainConfig]:
     """The training runs a study needs (for the progress bar and for ``--dry-run``)."""
     out: list[TrainConfig] = []
@@ -174,7 +189,7 @@ def plan(study: str, s: Settings) -> list[TrainConfig]:
             elif study == "aggregation":
                 out += [s.config(p, seed, aggregator=r) for r in RULES]
             elif study == "byzantine":
-                out += [s.config(p, seed, byzantine=1, byz_attack=a) for a in ATTACKS]
+                out += [_attack_config(s, p, seed, a) for a in ATTACKS]
                 out += [s.config(p, seed, aggregator=r) for r in RULES]
                 out += [s.config(p, seed, aggregator=r, byzantine=1, byz_attack="scaled")
                         for r in RULES]
@@ -424,7 +439,7 @@ def byzantine(store: RunStore, s: Settings, out: Path) -> dict:
     for p in s.presets:
         res[p] = {"deviation": {}, "reduction": {}, "effect": {}}
         for a in ATTACKS:
-            runs = [store.run(s.config(p, seed, byzantine=1, byz_attack=a), recorders=probe)
+            runs = [store.run(_attack_config(s, p, seed, a), recorders=probe)
                     for seed in range(s.seeds)]
             rows = [r.extra("aggregation") for r in runs]
             if not all(rows):
