@@ -243,7 +243,8 @@ def test_runs_trained_side_by_side_in_worker_processes_equal_the_serial_ones(sto
                                                                           calibration30):
     """``--jobs 2``: fl-vs-local's two runs trained at once, each in a worker process, give
     the very metrics the serial path gives, every round is counted once, and the study then
-    finds them finished; a run that fails in a worker is named in the error."""
+    finds them finished; so do two cross-MG transfers; a run that fails in a worker is named
+    in the error."""
     from dataclasses import replace
 
     from fedrl.studies.parallel import StudyRunError, train_runs
@@ -262,6 +263,20 @@ def test_runs_trained_side_by_side_in_worker_processes_equal_the_serial_ones(sto
     cal.write_text(json.dumps(calibration30))
     for c in configs:
         assert _rows(serial.run(c)) == _rows(store.run(c))
+    # two of the Non-FL run's cross-MG transfers, made side by side, equal the serial ones
+    from fedrl.studies.paper import _transfer, transfer_path, transfers
+    from fedrl.studies.parallel import train_transfers
+
+    t = replace(s, transfer_rounds=1)
+    pairs = transfers("fl-vs-local", store, t)
+    assert len(pairs) == 16 and {p[0].mode for p in pairs} == {"local"}   # 4 x 4 MGs
+    made = []
+    assert len(train_transfers(store, pairs[1:3], t, jobs=2,
+                               progress=lambda what, n: made.append(what))) == 2
+    assert made == ["transfer", "transfer"]
+    for cfg, src, dst in pairs[1:3]:
+        cached = json.loads(transfer_path(store.folder(cfg).root, src, dst, t).read_text())
+        assert cached["stealthy_burst_recall"] == _transfer(serial, serial.run(cfg), src, dst, t)
     bad = replace(TINY, rounds=3).config("ieee30", 0, mode="local")
     folder = store.folder(bad)
     folder.root.mkdir(parents=True)

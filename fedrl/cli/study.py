@@ -60,8 +60,8 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from fedrl.cli.train import auto_envs
-    from fedrl.studies.paper import plan, probed_keys, run_study
-    from fedrl.studies.parallel import StudyRunError, train_runs
+    from fedrl.studies.paper import plan, probed_keys, run_study, transfers
+    from fedrl.studies.parallel import StudyRunError, train_runs, train_transfers
     from fedrl.studies.runs import RunStore
 
     if args.study == "byzantine":
@@ -119,9 +119,11 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
     store.progress = progress
     store.notify = lambda msg: bar.write(f"brfed study: {msg}", file=sys.stderr)
     try:
-        if args.jobs > 1 and missing:
+        if args.jobs > 1:
             train_runs(store, missing, jobs=args.jobs, probed=probed_keys(args.study, s),
                        progress=progress, notify=store.notify)
+            train_transfers(store, transfers(args.study, store, s), s, jobs=args.jobs,
+                            progress=progress, notify=store.notify)
         payload = run_study(args.study, store, s, root)
     except StudyRunError as exc:
         bar.close()
@@ -179,9 +181,8 @@ def _common(p: argparse.ArgumentParser, byzantine: bool = False) -> None:
                         "else the cores divided by --jobs)")
     p.add_argument("--jobs", type=int, default=1,
                    help="training runs side by side, each in its own process (1): the "
-                        "study's unfinished runs are trained first, N at a time, then the "
-                        "study evaluates them; the cross-MG transfers and the evaluations "
-                        "stay serial")
+                        "study's unfinished runs, then fl-vs-local's cross-MG transfers, are "
+                        "made first, N at a time, then the study evaluates them (serially)")
     p.add_argument("--dry-run", action="store_true", dest="dry_run",
                    help="list the runs the study needs and which are already finished")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -224,10 +224,30 @@ def _transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings) 
     (frozen) under a head of its own trained from scratch for ``s.transfer_rounds`` rounds,
     starting at MTD amplitude ``s.transfer_init``, the other MGs acting with their trained
     models and not learning. Cached beside ``run``."""
-    path = run.folder.root / "transfer" / \
-        f"{src}-{dst}-r{s.transfer_rounds}-e{s.episodes}-a{s.transfer_init:g}.json"
-    made = store.cached_json(path, lambda: _train_transfer(store, run, src, dst, s))
+    made = store.cached_json(transfer_path(run.folder.root, src, dst, s),
+                             lambda: _train_transfer(store, run, src, dst, s))
     return made["stealthy_burst_recall"]
+
+
+def transfer_path(run_root: Path, src: int, dst: int, s: Settings) -> Path:
+    """Where :func:`_transfer` caches the transfer ``src -> dst`` of the run in ``run_root``."""
+    return run_root / "transfer" / \
+        f"{src}-{dst}-r{s.transfer_rounds}-e{s.episodes}-a{s.transfer_init:g}.json"
+
+
+def transfers(study: str, store: RunStore, s: Settings) -> list[tuple[TrainConfig, int, int]]:
+    """The cross-MG transfers ``(run config, src, dst)`` ``study`` makes: every ordered pair
+    of MGs, the MG's own encoder included, on each Non-FL run (fl-vs-local with
+    ``transfer_rounds > 0``; the runs must be finished)."""
+    if study != "fl-vs-local" or s.transfer_rounds <= 0:
+        return []
+    out = []
+    for p in s.presets:
+        for seed in range(s.seeds):
+            cfg = s.config(p, seed, mode="local")
+            n = len(_mg_names(store.run(cfg)))
+            out += [(cfg, src, dst) for dst in range(n) for src in range(n)]
+    return out
 
 
 def _train_transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings) -> dict:

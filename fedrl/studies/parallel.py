@@ -1,13 +1,15 @@
-"""A study's training runs, several at a time, each in its own worker process.
+"""A study's training work, several pieces at a time, each in its own worker process.
 
-The runs of a study are independent (each is one configuration, one seed), so on a machine with
-more cores than one run uses they can train side by side: :func:`train_runs` starts up to
-``jobs`` worker processes, each taking the next unfinished run and training it through the same
-:meth:`RunStore.run` as the serial path (so a run trained here is bit-for-bit the run a serial
-study makes, and the study that follows finds it finished and reuses it). Progress is the rows
-in each run's ``metrics.jsonl``, polled; a worker that fails sends its error back and the
-others finish their runs before it is raised; Ctrl-C reaches the workers, each checkpoints its
-last finished round, and the same command resumes.
+The runs of a study are independent (each is one configuration, one seed), and so are the
+cross-MG transfers of the FL / Non-FL study (one fresh head on one frozen encoder each). On a
+machine with more cores than one run uses they can train side by side: :func:`train_runs` and
+:func:`train_transfers` start up to ``jobs`` worker processes, each taking the next unfinished
+piece and making it through the same :class:`RunStore` calls as the serial path (so what is
+made here is bit-for-bit what a serial study makes, and the study that follows finds it done
+and reuses it). Progress is the rows in each run's ``metrics.jsonl``, polled, and the
+transfers finished; a worker that fails sends its error back and the others finish theirs
+before it is raised; Ctrl-C reaches the workers (a signal sent to this process alone is passed
+on), each keeps its last finished round, and the same command resumes.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import multiprocessing as mp
 import os
 import signal
 import time
+from dataclasses import dataclass
 
 from fedrl.studies.runs import Notify, Progress, RunStore
 from fedrl.train.config import TrainConfig
@@ -25,19 +28,33 @@ POLL_S = 0.5
 
 
 class StudyRunError(RuntimeError):
-    """A worker's run ended in an error: the run's folder and the error's message."""
+    """A worker's piece ended in an error: the run's folder (and transfer) and the message."""
 
 
-def _worker(root: str, cfg: dict, envs: int, probes: list[str], conn) -> None:
-    """Train one run in this process and send back how it ended."""
-    from fedrl.studies.paper import AggregationProbe
+@dataclass(frozen=True)
+class Task:
+    """One piece of a study's work: train the run of ``cfg`` (with the aggregation probe if
+    ``probe``), or, with ``transfer = (src, dst)``, that run's cross-MG transfer under
+    ``settings`` (:func:`fedrl.studies.paper._transfer`)."""
 
+    cfg: dict
+    probe: bool = False
+    transfer: tuple[int, int] | None = None
+    settings: object = None
+
+
+def _worker(root: str, envs: int, task: Task, conn) -> None:
+    """Do one task in this process and send back how it ended."""
     try:
-        config = TrainConfig.from_dict(cfg)
+        from fedrl.studies.paper import AggregationProbe, _transfer
+
         store = RunStore(root, envs=envs)
-        recorders = ({"aggregation": AggregationProbe}
-                     if config.key() in probes else None)
-        store.run(config, recorders=recorders)
+        config = TrainConfig.from_dict(task.cfg)
+        if task.transfer is None:
+            store.run(config, recorders={"aggregation": AggregationProbe} if task.probe
+                      else None)
+        else:
+            _transfer(store, store.run(config), *task.transfer, task.settings)
         conn.send(("ok", ""))
     except KeyboardInterrupt:
         conn.send(("interrupted", ""))
@@ -56,60 +73,87 @@ def train_runs(store: RunStore, configs: list[TrainConfig], *, jobs: int,
 
     ``probed``: the keys of the runs that train with the aggregation probe (the Byzantine
     study's attack runs; :func:`fedrl.studies.paper.probed_keys`). ``progress("round", n)`` is
-    called as the runs' rounds finish. Raises :class:`StudyRunError` for the first run that failed,
-    once every other worker has ended; re-raises ``KeyboardInterrupt`` after the workers
-    have checkpointed.
+    called as the runs' rounds finish. Raises :class:`StudyRunError` for the first run that
+    failed, once every other worker has ended; re-raises ``KeyboardInterrupt`` after the
+    workers have ended.
     """
+    tasks = {store.folder(c).root.name: Task(c.to_dict(), probe=c.key() in probed)
+             for c in configs if not store.is_finished(c)}
+    return _pool(store, tasks, jobs=jobs, progress=progress, notify=notify, context=context)
+
+
+def train_transfers(store: RunStore, transfers: list[tuple[TrainConfig, int, int]], settings,
+                    *, jobs: int, progress: Progress | None = None,
+                    notify: Notify | None = None, context: str = "spawn") -> list[str]:
+    """Make the cross-MG transfers ``(run config, src, dst)`` under ``settings`` not yet
+    cached, ``jobs`` at a time (the runs must be finished); ``progress("transfer", 1)`` as
+    each ends. Errors and Ctrl-C as :func:`train_runs`."""
+    from fedrl.studies.paper import transfer_path
+
+    tasks = {}
+    for cfg, src, dst in transfers:
+        if not store.is_finished(cfg):
+            raise StudyRunError(f"{store.folder(cfg).root.name}: the run is not finished, "
+                                "its transfers cannot be made")
+        if not transfer_path(store.folder(cfg).root, src, dst, settings).exists():
+            tasks[f"{store.folder(cfg).root.name} transfer {src}->{dst}"] = \
+                Task(cfg.to_dict(), transfer=(src, dst), settings=settings)
+    return _pool(store, tasks, jobs=jobs, progress=progress, notify=notify, context=context)
+
+
+def _pool(store: RunStore, tasks: dict[str, Task], *, jobs: int, progress: Progress | None,
+          notify: Notify | None, context: str) -> list[str]:
+    """Do ``tasks`` (name -> task) at most ``jobs`` at a time; the names of those done."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
-    todo = [c for c in configs if not store.is_finished(c)]
     ctx = mp.get_context(context)
-    active: dict[str, tuple] = {}            # folder -> (process, connection, rows counted)
+    active: dict[str, list] = {}             # name -> [process, connection, rows counted]
     failures: list[str] = []
-    trained: list[str] = []
+    done: list[str] = []
 
-    def count(folder: str) -> int:
-        path = store.root / "runs" / folder / "metrics.jsonl"
+    def rows(name: str) -> int:
+        path = store.root / "runs" / name / "metrics.jsonl"
         try:
             with open(path, "rb") as fh:
                 return sum(1 for line in fh if line.strip())
         except OSError:
             return 0
 
-    def report(folder: str) -> None:
-        proc, conn, seen = active[folder]
-        now = count(folder)
-        if now > seen:
+    def report(name: str) -> None:
+        if tasks[name].transfer is not None:
+            return
+        now = rows(name)
+        if now > active[name][2]:
             if progress is not None:
-                progress("round", now - seen)
-            active[folder] = (proc, conn, now)
+                progress("round", now - active[name][2])
+            active[name][2] = now
 
-    def reap(folder: str) -> None:
-        proc, conn, _ = active[folder]
+    def reap(name: str) -> None:
+        proc, conn, _ = active[name]
         proc.join()
-        report(folder)
-        status, message = conn.recv() if conn.poll() else ("error", "the worker died "
-                                                            f"(exit code {proc.exitcode})")
+        report(name)
+        status, message = conn.recv() if conn.poll() else (
+            "error", f"the worker died (exit code {proc.exitcode})")
         conn.close()
-        del active[folder]
+        del active[name]
         if status == "ok":
-            trained.append(folder)
+            done.append(name)
+            if tasks[name].transfer is not None and progress is not None:
+                progress("transfer", 1)
         elif status == "error":
-            failures.append(f"{folder}: {message}")
+            failures.append(f"{name}: {message}")
 
-    def start(cfg: TrainConfig) -> None:
-        folder = store.folder(cfg).root.name
+    def start(name: str) -> None:
         parent, child = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=_worker, name=f"brfed-study-{folder}",
-                           args=(str(store.root), cfg.to_dict(), store.envs, sorted(probed),
-                                 child))
+        proc = ctx.Process(target=_worker, name=f"brfed-study-{name}",
+                           args=(str(store.root), store.envs, tasks[name], child))
         proc.start()
         child.close()
-        active[folder] = (proc, parent, 0)
+        active[name] = [proc, parent, 0]
         if notify is not None:
-            notify(f"training {folder} ({len(active)} of {jobs} workers busy)")
+            notify(f"training {name} ({len(active)} of {jobs} workers busy)")
 
-    queue = list(todo)
+    queue = list(tasks)
     try:
         while queue or active:
             while queue and len(active) < jobs and not failures:
@@ -117,28 +161,20 @@ def train_runs(store: RunStore, configs: list[TrainConfig], *, jobs: int,
             if failures:
                 queue.clear()
             time.sleep(POLL_S)
-            for folder in list(active):
-                report(folder)
-                if not active[folder][0].is_alive():
-                    reap(folder)
+            for name in list(active):
+                report(name)
+                if not active[name][0].is_alive():
+                    reap(name)
     except KeyboardInterrupt:
-        # Ctrl-C in a terminal reaches the workers too; a signal sent to this process alone
-        # is passed on, and each worker checkpoints its last finished round before it ends
         for proc, _, _ in active.values():
             if proc.is_alive():
-                _interrupt(proc)
+                with contextlib.suppress(ProcessLookupError):      # it ended meanwhile
+                    os.kill(proc.pid, signal.SIGINT)
         for proc, conn, _ in active.values():
             proc.join()
             conn.close()
         raise
     if failures:
         raise StudyRunError(failures[0] + (f" (and {len(failures) - 1} more)"
-                                       if len(failures) > 1 else ""))
-    return trained
-
-
-def _interrupt(proc) -> None:
-    """SIGINT to a worker process (a no-op if it has ended)."""
-    with contextlib.suppress(ProcessLookupError):        # it ended meanwhile
-        os.kill(proc.pid, signal.SIGINT)
-
+                                           if len(failures) > 1 else ""))
+    return done
