@@ -20,9 +20,13 @@ import os
 import signal
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from fedrl.studies.runs import Notify, Progress, RunStore
 from fedrl.train.config import TrainConfig
+
+if TYPE_CHECKING:                 # hints only: a worker imports the studies when it runs
+    from fedrl.studies.paper import Settings
 
 POLL_S = 0.5
 
@@ -40,7 +44,7 @@ class Task:
     cfg: dict
     probe: bool = False
     transfer: tuple[int, int] | None = None
-    settings: object = None
+    settings: Settings | None = None
 
 
 def _worker(root: str, envs: int, task: Task, conn) -> None:
@@ -82,8 +86,8 @@ def train_runs(store: RunStore, configs: list[TrainConfig], *, jobs: int,
     return _pool(store, tasks, jobs=jobs, progress=progress, notify=notify, context=context)
 
 
-def train_transfers(store: RunStore, transfers: list[tuple[TrainConfig, int, int]], settings,
-                    *, jobs: int, progress: Progress | None = None,
+def train_transfers(store: RunStore, transfers: list[tuple[TrainConfig, int, int]],
+                    settings: Settings, *, jobs: int, progress: Progress | None = None,
                     notify: Notify | None = None, context: str = "spawn") -> list[str]:
     """Make the cross-MG transfers ``(run config, src, dst)`` under ``settings`` not yet
     cached, ``jobs`` at a time (the runs must be finished); ``progress("transfer", 1)`` as
