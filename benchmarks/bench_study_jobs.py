@@ -28,8 +28,7 @@ from harness import Contender, interleave, machine
 from fedrl.studies.paper import Settings, plan
 from fedrl.studies.parallel import train_runs
 from fedrl.studies.runs import RunStore
-
-TIMING = {"wall_s", "env_s", "learn_s", "env_steps_per_s"}
+from fedrl.train.server import TIMING  # a round's timing fields: differ run to run
 
 
 def cpu_all() -> float:

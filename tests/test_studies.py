@@ -12,6 +12,7 @@ from fedrl.studies.paper import PAPER, Settings, plan, run_study
 from fedrl.studies.runs import RunStore, _hash
 from fedrl.train.config import TrainConfig
 from fedrl.train.runfolder import RunFolderError
+from fedrl.train.server import TIMING
 
 TINY = Settings(presets=("ieee30",), seeds=1, rounds=1, episodes=1, transfer_rounds=0,
                 env={"k_steps": 8})
@@ -230,9 +231,6 @@ def test_a_run_another_process_is_training_is_waited_for_and_reused(store):
     assert rounds == [("round", cfg.rounds)]
     assert got["run"].metrics == first.metrics
     assert (folder.final / "model.pt").stat().st_mtime_ns == stamp     # not trained again
-
-
-TIMING = {"wall_s", "env_s", "learn_s", "env_steps_per_s"}
 
 
 def _rows(run) -> list[dict]:

@@ -245,9 +245,14 @@ def transfers(study: str, store: RunStore, s: Settings) -> list[tuple[TrainConfi
     for p in s.presets:
         for seed in range(s.seeds):
             cfg = s.config(p, seed, mode="local")
-            n = len(_mg_names(store.run(cfg)))
-            out += [(cfg, src, dst) for dst in range(n) for src in range(n)]
+            out += [(cfg, i, j) for i, j in _pairs(len(_mg_names(store.run(cfg))))]
     return out
+
+
+def _pairs(n: int) -> list[tuple[int, int]]:
+    """The transfers of one Non-FL run of ``n`` MGs, ``(src, dst)``: every ordered pair, each
+    MG's own encoder included (the reference its drop is measured from)."""
+    return [(src, dst) for dst in range(n) for src in range(n)]
 
 
 def _train_transfer(store: RunStore, run: StoredRun, src: int, dst: int, s: Settings) -> dict:
@@ -296,10 +301,8 @@ def _transfer_drop(store: RunStore, run: StoredRun, s: Settings) -> float:
     MG holds the server's one encoder, so there is no other MG's encoder to move (NaN)."""
     if run.config.mode == "fl":
         return float("nan")
-    n = len(_mg_names(run))
-    own = [_transfer(store, run, j, j, s) for j in range(n)]
-    drops = [own[j] - _transfer(store, run, i, j, s) for j in range(n) for i in range(n)
-             if i != j]
+    recall = {(i, j): _transfer(store, run, i, j, s) for i, j in _pairs(len(_mg_names(run)))}
+    drops = [recall[(j, j)] - recall[(i, j)] for i, j in recall if i != j]
     drops = [d for d in drops if np.isfinite(d)]   # an MG without stealthy bursts has no recall
     return 100.0 * float(np.mean(drops)) if drops else float("nan")
 
