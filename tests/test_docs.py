@@ -28,3 +28,18 @@ def test_pages_link_only_to_files_in_the_repository(page):
 def test_the_architecture_page_is_linked_from_the_readme():
     assert (ROOT / "docs" / "architecture.md").exists()
     assert "docs/architecture.md" in (ROOT / "README.md").read_text()
+
+
+STUDY_TABLES = sorted((ROOT / "benchmarks" / "results" / "studies").glob("*/*.md"))
+
+
+@pytest.mark.parametrize("table", STUDY_TABLES,
+                         ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_results_carry_each_study_table_as_the_study_wrote_it(table):
+    """RESULTS.md says every table is the markdown file a study wrote: each copied study
+    table's rows appear in it verbatim, as one block (a table edited by hand, or a study rerun
+    without its table pasted again, fails here)."""
+    rows = "\n".join(line for line in table.read_text().splitlines() if line.startswith("|"))
+    assert rows, f"{table} holds no table"
+    assert rows in (ROOT / "RESULTS.md").read_text(), \
+        f"RESULTS.md lacks the table of {table.relative_to(ROOT)}"
