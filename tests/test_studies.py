@@ -4,6 +4,7 @@ numbers beside ours, a finished run is reused, a run of another configuration is
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -52,7 +53,10 @@ def test_fl_vs_local_then_islanding_reuse_the_runs(store, tmp_path):
     stamp = {r: (store.root / "runs" / r / "final" / "model.pt").stat().st_mtime_ns
              for r in runs}
     run_study("islanding", store, TINY, out)
-    run_study("detection", store, TINY, out)
+    t0 = time.perf_counter()
+    payload = run_study("detection", store, TINY, out, started=t0 - 1000.0)
+    # a study whose runs were trained before run_study (--jobs) counts from its start
+    assert 1000.0 <= payload["wall_s"] < 1000.0 + (time.perf_counter() - t0) + 1e-6
     assert _runs(store) == runs
     assert stamp == {r: (store.root / "runs" / r / "final" / "model.pt").stat().st_mtime_ns
                      for r in runs}

@@ -7,6 +7,7 @@ import argparse
 import json
 import os
 import sys
+import time
 
 from fedrl.cli.common import (
     EXIT_FAILED,
@@ -118,13 +119,14 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
         bar.set_postfix_str(", ".join(parts), refresh=True)
     store.progress = progress
     store.notify = lambda msg: bar.write(f"brfed study: {msg}", file=sys.stderr)
+    started = time.perf_counter()
     try:
         if args.jobs > 1:
             train_runs(store, missing, jobs=args.jobs, probed=probed_keys(args.study, s),
                        progress=progress, notify=store.notify)
             train_transfers(store, transfers(args.study, store, s), s, jobs=args.jobs,
                             progress=progress, notify=store.notify)
-        payload = run_study(args.study, store, s, root)
+        payload = run_study(args.study, store, s, root, started=started)
     except StudyRunError as exc:
         bar.close()
         print(f"brfed study: a run failed: {exc}", file=sys.stderr)

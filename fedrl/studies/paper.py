@@ -856,13 +856,19 @@ RUNNERS = {"fl-vs-local": fl_vs_local, "aggregation": aggregation, "byzantine": 
            "privacy": privacy}
 
 
-def run_study(name: str, store: RunStore, s: Settings, out: str | Path) -> dict:
-    """Run study ``name`` (one of :data:`STUDIES`) and write ``out/<name>/``."""
+def run_study(name: str, store: RunStore, s: Settings, out: str | Path, *,
+              started: float | None = None) -> dict:
+    """Run study ``name`` (one of :data:`STUDIES`) and write ``out/<name>/``.
+
+    ``started`` is the ``time.perf_counter()`` reading at which the caller began the study
+    when it trained the runs first (``brfed study --jobs N``), so that ``wall_s`` is the whole
+    study's time and not only the evaluations'.
+    """
     if name not in RUNNERS:
         raise ValueError(f"unknown study {name!r}; known: {', '.join(STUDIES)}")
     folder = Path(out) / name
     folder.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() if started is None else started
     res = RUNNERS[name](store, s, folder)
     wall = time.perf_counter() - t0
     payload = {"study": name, "settings": {"presets": list(s.presets), "seeds": s.seeds,
