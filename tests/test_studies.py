@@ -285,3 +285,28 @@ def test_runs_trained_side_by_side_in_worker_processes_equal_the_serial_ones(sto
     folder.write_config(TrainConfig.from_dict({**bad.to_dict(), "rounds": 7}).to_dict(), {})
     with pytest.raises(StudyRunError, match=f"{folder.root.name}: .*another configuration"):
         train_runs(store, [bad], jobs=2)
+
+
+def test_the_tornado_names_each_level_at_its_bar_s_outer_end(tmp_path):
+    """Labels sit at the bars' ends, never on the base line over both bars: one per level on
+    opposite sides, one combined at the far end when both lie on one side, one for a factor
+    whose levels both equal the base."""
+    from fedrl.studies.paper import plot_tornado
+    b = 0.85
+    res = {"ieee30": {"base": {"eta_q": b, "stealthy_burst_recall": 0.99}, "factors": {
+        "opposite": {"levels": [["1", 0.80, 0.9], ["3", 0.88, 1.0]], "eta_q_range_pct": 9.4},
+        "one side": {"levels": [["0.2", 0.86, 1.0], ["0.7", 0.87, 1.0]],
+                     "eta_q_range_pct": 2.4},
+        "high = base": {"levels": [["0.1", 0.84, 1.0], ["0.45", b, 0.99]],
+                        "eta_q_range_pct": 1.2},
+        "inert": {"levels": [["2", b, 0.99], ["8", b, 0.99]], "eta_q_range_pct": 0.0}}}}
+    out = tmp_path / "fig_tornado.png"
+    placed = plot_tornado(res, out)
+    assert out.stat().st_size > 10_000
+    by = {}
+    for factor, text, x, ha in placed["ieee30"]:
+        by.setdefault(factor, []).append((text, x, ha))
+    assert by["opposite"] == [("1", 0.80, "right"), ("3", 0.88, "left")]
+    assert by["one side"] == [("0.2 / 0.7", 0.87, "left")]
+    assert by["high = base"] == [("0.1", 0.84, "right"), ("0.45 (= base)", b, "left")]
+    assert by["inert"] == [("2 / 8 (both = base)", b, "left")]

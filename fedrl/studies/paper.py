@@ -751,26 +751,50 @@ def sensitivity(store: RunStore, s: Settings, out: Path) -> dict:
             t.add(f"{p} {name}", vals[0][0], vals[1][0], vals[0][1], vals[1][1], rq,
                   vals[0][2], vals[1][2], rr)
     t.write(out, "fig_tornado")
+    plot_tornado(res, out / "fig_tornado.png")
+    return res
+
+
+def plot_tornado(res: dict, path: Path) -> dict[str, list[tuple[str, str, float, str]]]:
+    """Draw ``fig:tornado`` from the sensitivity study's result (``result.json``'s
+    ``result``): one panel per preset, a bar per factor from the base eta_q to each level's,
+    widest range on top, each level named at its bar's outer end (one label when both levels
+    lie on one side). Returns the labels placed, ``(factor, text, x, align)`` per preset."""
     plt = _plt()
-    fig, axes = plt.subplots(1, len(s.presets), figsize=(7 * len(s.presets), 4.5),
+    placed: dict[str, list[tuple[str, str, float, str]]] = {}
+    presets = list(res)
+    fig, axes = plt.subplots(1, len(presets), figsize=(7 * len(presets), 4.5),
                              constrained_layout=True, squeeze=False)
-    for ax, p in zip(axes[0], s.presets):
+    for ax, p in zip(axes[0], presets):
         f = res[p]["factors"]
         order = sorted(f, key=lambda k: f[k]["eta_q_range_pct"])
         b = res[p]["base"]["eta_q"]
+        placed[p] = []
         for y, k in enumerate(order):
-            lo, hi = f[k]["levels"][0][1], f[k]["levels"][1][1]
+            (l_lo, lo, _), (l_hi, hi, _) = f[k]["levels"]
             ax.barh(y, lo - b, left=b, color="tab:blue", alpha=0.7)
             ax.barh(y, hi - b, left=b, color="tab:red", alpha=0.7)
-            ax.annotate(f"{f[k]['levels'][0][0]} / {f[k]['levels'][1][0]}", (b, y),
-                        fontsize=6, va="center")
+            if lo == b and hi == b:                  # an inert factor: one label
+                marks = [(f"{l_lo} / {l_hi} (both = base)", b, False)]
+            elif (lo - b) * (hi - b) > 0:            # both on one side: one label, far end
+                far = max(lo, hi, key=lambda q: abs(q - b))
+                marks = [(f"{l_lo} / {l_hi}", far, far < b)]
+            else:                                    # one each side, or one equal to base
+                marks = [(l_lo + (" (= base)" if lo == b else ""), lo, lo < b or hi > b),
+                         (l_hi + (" (= base)" if hi == b else ""), hi,
+                          hi < b or (hi == b and lo > b))]
+            for text, q, left in marks:
+                ha = "right" if left else "left"
+                ax.annotate(f" {text} ", (q, y), fontsize=6, va="center", ha=ha)
+                placed[p].append((k, text, q, ha))
         ax.axvline(b, color="k", lw=0.8)
+        ax.margins(x=0.2)
         ax.set_yticks(range(len(order)), order, fontsize=7)
         ax.set_xlabel("detection quality eta_q (blue: low level, red: high)")
         ax.set_title(f"fig:tornado — {p}")
-    fig.savefig(out / "fig_tornado.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    return res
+    return placed
 
 
 # --------------------------------------------------------------------------- privacy
