@@ -774,15 +774,14 @@ def plot_tornado(res: dict, path: Path) -> dict[str, list[tuple[str, str, float,
             (l_lo, lo, _), (l_hi, hi, _) = f[k]["levels"]
             ax.barh(y, lo - b, left=b, color="tab:blue", alpha=0.7)
             ax.barh(y, hi - b, left=b, color="tab:red", alpha=0.7)
-            if lo == b and hi == b:                  # an inert factor: one label
-                marks = [(f"{l_lo} / {l_hi} (both = base)", b, False)]
-            elif (lo - b) * (hi - b) > 0:            # both on one side: one label, far end
+            inert = lo == hi == b
+            if inert or (lo - b) * (hi - b) > 0:     # one side (or none): one label, far end
                 far = max(lo, hi, key=lambda q: abs(q - b))
-                marks = [(f"{l_lo} / {l_hi}", far, far < b)]
-            else:                                    # one each side, or one equal to base
-                marks = [(l_lo + (" (= base)" if lo == b else ""), lo, lo < b or hi > b),
-                         (l_hi + (" (= base)" if hi == b else ""), hi,
-                          hi < b or (hi == b and lo > b))]
+                marks = [(f"{l_lo} / {l_hi}" + (" (both = base)" if inert else ""), far,
+                          far < b)]
+            else:      # one each side; a level equal to the base faces away from the other
+                marks = [(lab + (" (= base)" if q == b else ""), q, q < b or (q == b and o > b))
+                         for lab, q, o in ((l_lo, lo, hi), (l_hi, hi, lo))]
             for text, q, left in marks:
                 ha = "right" if left else "left"
                 ax.annotate(f" {text} ", (q, y), fontsize=6, va="center", ha=ha)
