@@ -43,3 +43,29 @@ def test_results_carry_each_study_table_as_the_study_wrote_it(table):
     assert rows, f"{table} holds no table"
     assert rows in (ROOT / "RESULTS.md").read_text(), \
         f"RESULTS.md lacks the table of {table.relative_to(ROOT)}"
+
+
+README_TRAIN_ROWS = {"trained (mean action)": "trained", "trained (sampled)": "trained_sampled",
+                     "max_mtd (always full amplitude)": "max_mtd", "random": "random",
+                     "eta_rule (scripted)": "eta_rule", "zero (no MTD)": "zero"}
+README_TRAIN_COLUMNS = ("mean_reward", "stealthy_burst_recall", "sparse_burst_recall",
+                        "mean_fpr")
+
+
+def test_the_readme_training_table_is_bench_train_json_rounded_once():
+    """The README's trained-against-scripted table holds ``bench_train.json``'s mean ± std
+    rounded once to three decimals (a hand-copied or twice-rounded figure fails here)."""
+    import json
+    summary = json.loads((ROOT / "benchmarks" / "results" / "bench_train.json").read_text())
+    summary = summary["ieee30"]["summary"]
+    seen = set()
+    for line in (ROOT / "README.md").read_text().splitlines():
+        cells = [c.strip().strip("*") for c in line.strip().strip("|").split("|")]
+        if len(cells) != 5 or cells[0] not in README_TRAIN_ROWS:
+            continue
+        key = README_TRAIN_ROWS[cells[0]]
+        seen.add(key)
+        for cell, column in zip(cells[1:], README_TRAIN_COLUMNS):
+            fig = summary[key][column]
+            assert cell == f"{fig['mean']:.3f} ± {fig['std']:.3f}", (key, column, cell)
+    assert seen == set(README_TRAIN_ROWS.values())
