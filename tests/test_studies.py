@@ -42,6 +42,16 @@ def test_fl_vs_local_then_islanding_reuse_the_runs(store, tmp_path):
         assert 0.0 <= m <= 1.0 and sd == 0.0            # one seed: no spread
         assert np.isfinite(res[mode]["mean_reward"][0])
     assert set(res["baselines"]) == {"zero", "max_mtd", "eta_rule", "random"}
+    # each [mean, std] comes with the per-seed values it was taken over, in result.json too
+    written = json.loads((out / "fl-vs-local" / "result.json").read_text())
+    samples = written["samples"]["ieee30"]
+    for mode in ("local", "fl"):
+        assert set(samples[mode]) == set(res[mode]) - {"transfer_drop_pp"}   # no transfer
+        for key in samples[mode]:
+            m = written["result"]["ieee30"][mode][key][0]
+            seeds = [x for x in samples[mode][key] if x is not None and np.isfinite(x)]
+            assert len(samples[mode][key]) == TINY.seeds
+            assert (np.isnan(m) and not seeds) or m == pytest.approx(np.mean(seeds)), key
     runs = _runs(store)
     assert len(runs) == 2 and {r.split("-")[1] for r in runs} == {"local", "fl"}
     md = (out / "fl-vs-local").glob("*.md")
@@ -310,3 +320,15 @@ def test_the_tornado_names_each_level_at_its_bar_s_outer_end(tmp_path):
     assert by["one side"] == [("0.2 / 0.7", 0.87, "left")]
     assert by["high = base"] == [("0.1", 0.84, "right"), ("0.45 (= base)", b, "left")]
     assert by["inert"] == [("2 / 8 (both = base)", b, "left")]
+
+
+def test_mean_std_keeps_each_seed_s_value_and_seed_samples_mirrors_the_result():
+    from fedrl.studies.report import mean_std, seed_samples
+    ms = mean_std(iter([1.0, None, 3.0, float("nan")]))
+    assert tuple(ms) == (2.0, 1.0)                       # population std, NaN and None left out
+    assert ms.samples[:3] == (1.0, None, 3.0) and np.isnan(ms.samples[3])
+    empty = mean_std([])
+    assert np.isnan(empty).all() and empty.samples == ()
+    tree = {"ieee30": {"fl": {"recall": mean_std([0.5, 0.7]), "label": "x"}, "n": 3.0}}
+    assert seed_samples(tree) == {"ieee30": {"fl": {"recall": [0.5, 0.7]}}}
+    assert seed_samples({"n": 3.0}) is None

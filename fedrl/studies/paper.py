@@ -1,6 +1,8 @@
 """The paper's experiments ("Simulation Results and Discussion"), each one function that trains
 (or reuses) runs through a :class:`~fedrl.studies.runs.RunStore`, evaluates them on held-out
-episodes and writes ``OUT/<study>/``: CSV and markdown tables, PNG figures, ``result.json``.
+episodes and writes ``OUT/<study>/``: CSV and markdown tables, PNG figures, ``result.json``
+(``result``: every figure as ``[mean, std]`` over seeds; ``samples``: the same keys, each
+figure's per-seed values in the order the seeds were taken).
 
 =================  ====================================================================
 ``fl-vs-local``    ``tab:flnofl_real`` and ``fig:detrate_quality``: FL against Non-FL
@@ -30,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from fedrl.federation.aggregation import make_aggregator
-from fedrl.studies.report import Table, mean_std
+from fedrl.studies.report import Table, mean_std, seed_samples
 from fedrl.studies.runs import RunStore, StoredRun
 from fedrl.train.config import RULES, TrainConfig
 
@@ -899,7 +901,8 @@ def run_study(name: str, store: RunStore, s: Settings, out: str | Path, *,
                                            "transfer_rounds": s.transfer_rounds,
                                            "transfer_init": s.transfer_init,
                                            "env": s.env or {}},
-               "wall_s": wall, "result": _jsonable(res)}
+               "wall_s": wall, "result": _jsonable(res),
+               "samples": _jsonable(seed_samples(res) or {})}
     (folder / "result.json").write_text(json.dumps(payload, indent=2, default=float))
     return payload
 

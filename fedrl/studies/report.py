@@ -9,13 +9,34 @@ from pathlib import Path
 import numpy as np
 
 
-def mean_std(values) -> tuple[float, float]:
+class SeedStat(tuple):
+    """A ``(mean, std)`` pair over seeds that keeps the values it was taken over in
+    ``samples`` (one per seed, None or NaN where a seed had none), so that a study's
+    ``result.json`` can carry each seed's figure beside the pair."""
+
+    samples: tuple
+
+
+def mean_std(values) -> SeedStat:
     """Mean and (population) standard deviation over seeds, NaN-aware; (nan, nan) if empty."""
-    v = np.asarray([x for x in values if x is not None], float)
+    raw = [x for x in values]
+    v = np.asarray([x for x in raw if x is not None], float)
     v = v[np.isfinite(v)]
-    if v.size == 0:
-        return float("nan"), float("nan")
-    return float(v.mean()), float(v.std())
+    out = SeedStat((float("nan"), float("nan")) if v.size == 0
+                   else (float(v.mean()), float(v.std())))
+    out.samples = tuple(None if x is None else float(x) for x in raw)
+    return out
+
+
+def seed_samples(tree):
+    """The per-seed values behind every :func:`mean_std` pair in a nested result, as a tree
+    of the same keys (branches without such pairs left out); None if there are none."""
+    if isinstance(tree, SeedStat):
+        return list(tree.samples)
+    if isinstance(tree, dict):
+        out = {str(k): s for k, v in tree.items() if (s := seed_samples(v)) is not None}
+        return out or None
+    return None
 
 
 def fmt(value, digits: int = 3) -> str:
