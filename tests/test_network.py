@@ -95,3 +95,28 @@ def test_admittances_refill_equals_the_rebuilt_matrices(name):
     np.testing.assert_array_equal(ybus.data, net.admittance()[0].data)
     with pytest.raises(NetworkError, match="entries"):
         adm.set(np.ones(nl + 1))
+
+
+def test_the_refill_kernel_is_compiled_once_then_read_from_numba_s_cache(tmp_path):
+    """The branch refill is a module-level numba function, so a second process finds the
+    first one's compiled code on disk (a closure's cache entry misses in every new process:
+    each paid a second of compilation and wrote one more file)."""
+    import os
+    import subprocess
+    import sys
+    code = ("import numpy as np\n"
+            "from gridopt import Network, load_case\n"
+            "from gridopt.network import Admittances\n"
+            "from gridopt.refill_kernel import refill\n"
+            "net = Network(load_case('case30'))\n"
+            "x = net.x0.copy(); x[3] *= 1.1\n"
+            "assert Admittances(net).set(x)\n"
+            "s = refill.stats\n"
+            "print(len(s.cache_hits), len(s.cache_misses))\n")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    runs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                           text=True, check=True).stdout.split() for _ in range(2)]
+    assert runs[0] == ["0", "1"]                        # compiled and written
+    assert runs[1] == ["1", "0"]                        # read back, nothing compiled
+    files = sorted(p.name for p in tmp_path.rglob("refill_kernel.refill-*"))
+    assert len(files) == 2                              # one index, one compiled entry
