@@ -147,6 +147,30 @@ def test_more_environment_copies_change_the_speed_not_the_result(calibration30):
     two.close()
 
 
+def test_environment_workers_leave_ctrl_c_to_the_trainer_and_close_mid_step(calibration30):
+    """Ctrl-C reaches the whole process group; the workers ignore it from birth (their
+    SIGINT disposition, read from /proc), so only the trainer answers, with one line and a
+    checkpoint. Closing with a step still in flight drains it and ends every worker."""
+    from pathlib import Path
+
+    from fedrl.env import make_env
+    tr = _trainer(calibration30, episodes=2, envs=2)
+    procs = list(tr.vec._procs)
+    for proc in procs:
+        status = Path(f"/proc/{proc.pid}/status").read_text()
+        ignored = int(next(line for line in status.splitlines()
+                           if line.startswith("SigIgn:")).split()[1], 16)
+        assert ignored & (1 << (signal.SIGINT - 1)), "a worker would print a traceback"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # ours untouched
+    tr.vec.reset([0, 1])
+    env = tr.vec.local or make_env(**tr.env_kwargs, calibration=calibration30)
+    tr.vec.send_step(0, {a: env.action_space(a).sample() for a in env.possible_agents})
+    tr.close()                                           # the step's answer is still queued
+    for proc in procs:
+        proc.join(timeout=10)
+        assert proc.exitcode == 0
+
+
 def test_config_validation_names_the_field(monkeypatch):
     with pytest.raises(ConfigError, match="rounds"):
         TrainConfig(rounds=0)

@@ -11,14 +11,19 @@ Workers are started with the ``spawn`` method: ``fork`` after torch has started 
 can deadlock a child for good (libgomp's state is copied mid-use; seen with SuperSuit's
 ``concat_vec_envs_v1`` inside the detector's autoencoder training). Each worker limits BLAS and
 OpenMP to one thread (threadpoolctl): the environment's linear algebra is small, and two copies
-on two cores would otherwise fight over threads.
+on two cores would otherwise fight over threads. Workers ignore Ctrl-C from birth (SIGINT is
+ignored while they start, a disposition the new interpreter keeps): the parent alone handles
+it, writes its checkpoint and closes them, with no traceback from each worker.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
+import threading
 import traceback
 from collections.abc import Sequence
+from contextlib import contextmanager
 
 
 def _slim(out, keys):
@@ -29,7 +34,22 @@ def _slim(out, keys):
     return obs, rew, term, trunc, {a: {k: i[k] for k in keys if k in i} for a, i in infos.items()}
 
 
+@contextmanager
+def _sigint_ignored():
+    """SIGINT ignored inside the block (main thread only: elsewhere nothing changes), so that
+    processes started in it ignore Ctrl-C from their first instruction."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _worker(conn, env_kwargs: dict, info_keys) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
     try:
         from threadpoolctl import threadpool_limits
         threadpool_limits(1)
@@ -57,13 +77,18 @@ def _worker(conn, env_kwargs: dict, info_keys) -> None:
                 name, args = data
                 out = getattr(env, name)(*args)
             elif cmd == "close":
-                conn.send(("ok", None))
+                conn.send(("closed", None))
                 break
             else:
                 raise ValueError(f"unknown command {cmd!r}")
             conn.send(("ok", out))
+        except (BrokenPipeError, EOFError):     # the parent is gone: nothing to report to
+            break
         except Exception:
-            conn.send(("error", traceback.format_exc()))
+            try:
+                conn.send(("error", traceback.format_exc()))
+            except (BrokenPipeError, EOFError):
+                break
     conn.close()
 
 
@@ -96,7 +121,8 @@ class VectorCluster:
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(child, self.env_kwargs, info_keys),
                                daemon=True)
-            proc.start()
+            with _sigint_ignored():
+                proc.start()
             child.close()
             self._conns.append(parent)
             self._procs.append(proc)
@@ -153,7 +179,9 @@ class VectorCluster:
         for conn in self._conns:
             try:
                 conn.send(("close", None))
-                conn.recv()
+                # a step still in flight (Ctrl-C between send_step and recv_step) answers first
+                while conn.recv()[0] != "closed":
+                    pass
             except (OSError, EOFError, BrokenPipeError):
                 pass
             conn.close()
