@@ -361,6 +361,21 @@ def test_simulate_refuses_an_unwritable_plot_before_calibrating(capsys, tmp_path
     (["audit", "case30", "--dfacts", "10=-0.9999999999"], "numerically singular"),
     (["audit", "case30", "--sigma", "1e-300"], "the weights 1/sigma^2 overflow"),
     (["study", "detection", "--jobs", "0"], "--jobs must be >= 1"),
+    # an output folder nothing can be written to (os.access says yes to root), before any run
+    (["study", "detection", "--root", "/proc/brfed", "--seeds", "1"], "--root /proc/brfed"),
+    (["study", "aggregation", "--presets", "ieee30,,ieee118", "--dry-run"], "an empty item"),
+    (["study", "byzantine", "--dry-run"], "--dry-run applies with --training"),
+    (["study", "byzantine", "--spread", "-1"], "--spread must be >= 0"),
+    (["study", "byzantine", "--dim", "0"], "--dim must be >= 1"),
+    (["audit", "case30", "--targets", "1,,2"], "--targets 1,,2: an empty item"),
+    (["audit", "case30", "--targets", ","], "--targets ,: an empty item"),
+    (["audit", "case30", "--targets", "99"], "--targets: bus 99 is not in case30"),
+    (["audit", "case30", "--attack", "load", "--tau", "1e300"], "--tau must be in (-1, 10]"),
+    (["audit", "case30", "--attack", "load", "--tau", "-2"], "--tau must be in (-1, 10]"),
+    (["audit", "case30", "--tau", "0.2"], "--tau applies to --attack load only"),
+    (["audit", "case30", "--attack", "sparse", "--rho", "2"], "--rho must be in (0, 1]"),
+    (["opf", "case30", "--dfacts", "999=0.1"], "--dfacts: branch row 999 does not exist"),
+    (["opf", "case30", "--export", "999=5"], "--export: bus 999 is not in case30"),
 ])
 def test_bad_input_is_one_line_naming_the_option_and_nothing_is_written(capsys, argv, words):
     code, out, err = run(capsys, *argv)
@@ -378,7 +393,7 @@ def test_the_scipy_solver_is_not_offered_for_a_qp(capsys):
 
 def test_messages_name_a_bundled_case_not_its_install_path(capsys):
     code, _, err = run(capsys, "opf", "case30", "--bes", "99=1")
-    assert code == 2 and "case30 (bundled): bus 99 is not in the case" in err
+    assert code == 2 and "--bes: bus 99 is not in case30" in err
     assert "/" not in err
 
 

@@ -150,6 +150,9 @@ def test_study_cli_writes_json_and_a_chart(capsys, tmp_path):
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert "reward_weighted" in capsys.readouterr().out
     assert main(["study", "byzantine", "--clients", "2", "--byzantine", "2"]) == 2
+    same = tmp_path / "same.png"                 # the JSON would overwrite its own figure
+    assert main(["study", "byzantine", "--dim", "20", "--seeds", "1", "--json", str(same)]) == 2
+    assert not same.exists()
 
 
 def test_privacy_edge_cases():
@@ -161,3 +164,34 @@ def test_privacy_edge_cases():
     assert edge
     with pytest.warns(UserWarning, match="epsilon < 1"):
         sigma_for_epsilon(2.0, 1e-5, 1.0)
+
+
+def test_large_noise_searches_larger_orders_and_never_reports_a_negative_epsilon(capsys):
+    """At q = 1 the RDP of R rounds is R alpha / 2 z^2; Opacus converts with Balle et al.'s
+    bound. With lots of noise the best order lies beyond RDP_ORDERS' largest (63): the wider
+    search gives exactly the closed form's minimum over all orders tried, an interior optimum
+    is left as it was, and huge noise reports 0, not the conversion's slightly negative value."""
+    from fedrl.federation.privacy import RDP_ORDERS, RDP_ORDERS_HIGH
+
+    def closed(z, rounds, delta, orders):
+        a = np.asarray(orders, float)
+        eps = rounds * a / (2 * z * z) - (np.log(delta) + np.log(a)) / (a - 1) \
+            + np.log((a - 1) / a)
+        return float(eps.min()), float(a[eps.argmin()])
+
+    acc = PrivacyAccountant()
+    acc.step(100.0, 1.0)
+    want, order = closed(100.0, 1, 1e-5, RDP_ORDERS + RDP_ORDERS_HIGH)
+    assert acc.epsilon(1e-5) == pytest.approx(want, rel=1e-9)
+    assert acc.optimal_order == order > RDP_ORDERS[-1] and not acc.upper_edge_order
+    assert want < closed(100.0, 1, 1e-5, RDP_ORDERS)[0]          # the narrow search was loose
+    mid = PrivacyAccountant()
+    mid.step(2.0, 1.0, rounds=10)                                  # interior optimum: unchanged
+    assert mid.epsilon(1e-5) == pytest.approx(closed(2.0, 10, 1e-5, RDP_ORDERS)[0], rel=1e-9)
+    huge = PrivacyAccountant()
+    huge.step(1e6, 1.0)
+    assert huge.epsilon(1e-5) == 0.0
+    with pytest.raises(ValueError, match="overflows"):
+        PrivacyAccountant().step(1e300, 1e-300)
+    assert main(["privacy", "--sigma", "1e300", "--clip", "1e-300", "--rounds", "1"]) == 2
+    assert "noise multiplier" in capsys.readouterr().err

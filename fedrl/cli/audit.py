@@ -9,10 +9,15 @@ from fedrl.cli.common import (
     InputError,
     emit,
     finite_float,
+    items,
     load,
     pairs,
+    require_branch_rows,
+    require_buses,
     seed,
 )
+
+TAU_MAX = 10.0      # --tau: believed loads at most 11 times the real ones (1e300 overflowed)
 
 
 # ---------------------------------------------------------------------------- audit
@@ -24,18 +29,36 @@ def cmd_audit(args: argparse.Namespace) -> int:
     for row, dx in dfacts.items():
         if dx <= -1.0:
             raise InputError(f"--dfacts {row}={dx}: the reactance change must be > -1 (x > 0)")
+    # an option of another attack would be ignored without a word: refuse it instead
+    for option, value, attacks in (("--tau", args.tau, ("load",)), ("--tie", args.tie, ("load",)),
+                                   ("--rho", args.rho, ("sparse",)),
+                                   ("--scale", args.scale, ("stealthy",)),
+                                   ("--targets", args.targets, ("stealthy",))):
+        if value is not None and args.attack not in attacks:
+            raise InputError(f"{option} applies to --attack {' or '.join(attacks)} only, not "
+                             f"--attack {args.attack}")
+    tau = 0.1 if args.tau is None else args.tau
+    rho = 0.1 if args.rho is None else args.rho
+    scale = 0.02 if args.scale is None else args.scale
+    if not -1.0 < tau <= TAU_MAX:
+        raise InputError(f"--tau must be in (-1, {TAU_MAX:g}] (loads stay positive; at most "
+                         f"{TAU_MAX + 1:g} times their level), got {tau:g}")
+    if not 0.0 < rho <= 1.0:
+        raise InputError(f"--rho must be in (0, 1] (a fraction of the channels), got {rho:g}")
+    require_branch_rows(case, dfacts, "--dfacts")
     targets = None
-    if args.targets:
+    if args.targets is not None:
         try:
-            targets = [int(t) for t in args.targets.split(",") if t.strip()]
+            targets = [int(t) for t in items(args.targets, "--targets")]
         except ValueError:
             raise InputError("--targets takes comma-separated bus numbers") from None
+        require_buses(case, targets, "--targets")
     if not 0 < args.alpha < 1:
         raise InputError(f"--alpha must be in (0, 1), got {args.alpha}")
     if args.trials < 1:
         raise InputError("--trials must be >= 1")
-    if args.scale < 0:
-        raise InputError(f"--scale must be >= 0 (a standard deviation), got {args.scale:g}")
+    if scale < 0:
+        raise InputError(f"--scale must be >= 0 (a standard deviation), got {scale:g}")
     if args.sigma is not None and args.sigma <= 0:
         raise InputError("--sigma must be positive")
     if args.accuracy is not None and not args.accuracy > 0:
@@ -47,11 +70,12 @@ def cmd_audit(args: argparse.Namespace) -> int:
     tie = pairs(args.tie, "--tie")
     if len(tie) > 1:
         raise InputError("--tie takes one BUS=MW pair (the boundary bus)")
+    require_buses(case, tie, "--tie")
     tie_bus, tie_mw = next(iter(tie.items())) if tie else (None, 0.0)
     out = run_audit(case, dfacts={r - 1: dx for r, dx in dfacts.items()}, attack=args.attack,
                     knowledge=args.knowledge, model=args.model, alpha=args.alpha,
-                    trials=args.trials, seed=args.seed, sigma=args.sigma, scale=args.scale,
-                    rho=args.rho, targets=targets, tau=args.tau, tie_bus=tie_bus,
+                    trials=args.trials, seed=args.seed, sigma=args.sigma, scale=scale,
+                    rho=rho, targets=targets, tau=tau, tie_bus=tie_bus,
                     tie_mw=tie_mw, accuracy=args.accuracy)
     if args.json:
         emit(out)
@@ -109,13 +133,13 @@ def add_parsers(sub) -> None:
     au.add_argument("--sigma", type=finite_float, default=None,
                     help="measurement standard deviation, p.u., every channel (DC default 0.01; "
                          "AC default per kind: 0.01 injections, 0.008 flows, 0.004 |V|)")
-    au.add_argument("--scale", type=finite_float, default=0.02,
+    au.add_argument("--scale", type=finite_float, default=None,
                     help="stealthy attack: std of the angle shift per bus, radians (0.02)")
-    au.add_argument("--rho", type=finite_float, default=0.1,
-                    help="sparse attack: fraction of channels attacked (0.1)")
-    au.add_argument("--tau", type=finite_float, default=0.1,
+    au.add_argument("--rho", type=finite_float, default=None,
+                    help="sparse attack: fraction of channels attacked, in (0, 1] (0.1)")
+    au.add_argument("--tau", type=finite_float, default=None,
                     help="load attack: believed-load change as a fraction of the load, "
-                         "negative for lighter (0.1)")
+                         "negative for lighter, in (-1, 10] (0.1)")
     au.add_argument("--tie", metavar="BUS=MW",
                     help="load attack: also fake MW more export at this boundary bus")
     au.add_argument("--accuracy", type=finite_float, default=None,

@@ -8,6 +8,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import NoReturn
@@ -90,6 +91,56 @@ def pairs(text: str | None, what: str, key_type: type = int) -> dict:
             raise InputError(f"{what}: {key} given twice")
         out[key] = val
     return out
+
+
+def items(text: str, what: str) -> list[str]:
+    """Split ``A,B,C`` into its items, refusing an empty list or an empty item (``a,,b``)
+    with the option's name rather than ignoring it."""
+    if not text.strip():
+        raise InputError(f"{what}: empty; give items separated by commas")
+    out = [t.strip() for t in text.split(",")]
+    if not all(out):
+        raise InputError(f"{what} {text}: an empty item between commas")
+    return out
+
+
+def writable_folder(path: str, option: str, *, create: bool = True) -> None:
+    """Fail before any work when ``path`` cannot hold output: the folder is made (with
+    ``create``) and a file is created in it and removed again, which also tells a read-only
+    folder when running as root (``os.access`` says yes to everything there). Without
+    ``create`` a missing folder is only checked to lie under an existing one."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise InputError(f"{option} {path} is a file, not a folder")
+    if not p.exists() and not create:
+        return
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=p, prefix=".brfed-write-check-"):
+            pass
+    except OSError as exc:
+        raise InputError(f"{option} {path}: not writable ({exc.strerror})") from None
+
+
+def require_buses(case, buses, option: str) -> None:
+    """Every bus number in ``buses`` is one of ``case``'s (MATPOWER numbers), or an error
+    naming ``option``."""
+    known = set(int(b) for b in case.bus_numbers)
+    missing = [int(b) for b in buses if int(b) not in known]
+    if missing:
+        raise InputError(f"{option}: bus {', '.join(map(str, missing))} is not in {case.name} "
+                         f"(its buses are numbered {min(known)}..{max(known)}, "
+                         f"{len(known)} of them)")
+
+
+def require_branch_rows(case, rows, option: str) -> None:
+    """Every 1-based branch row in ``rows`` exists in ``case``, or an error naming
+    ``option``."""
+    n = case.branch.shape[0]
+    bad = [int(r) for r in rows if not 1 <= int(r) <= n]
+    if bad:
+        raise InputError(f"{option}: branch row {', '.join(map(str, bad))} does not exist "
+                         f"({case.name} has rows 1..{n})")
 
 
 def require_positive(value: float, option: str, unit: str = "") -> None:

@@ -20,24 +20,28 @@ from fedrl.cli.common import (
 
 # ---------------------------------------------------------------------------- privacy
 def cmd_privacy(args: argparse.Namespace) -> int:
-    from fedrl.federation.privacy import cumulative_epsilon
-
     require_positive(args.sigma, "--sigma")
     require_positive(args.clip, "--clip")
     if args.rounds < 1:
         raise InputError("--rounds must be >= 1")
     if not 0 < args.delta < 1:
         raise InputError("--delta must be in (0, 1)")
+    from fedrl.federation.privacy import PrivacyAccountant
+
+    acc = PrivacyAccountant()
     try:
-        eps, edge = cumulative_epsilon(args.sigma, args.clip, args.rounds, args.delta)
-    except (ZeroDivisionError, OverflowError):
+        acc.step(args.sigma, args.clip, args.rounds)
+        eps = acc.epsilon(args.delta)
+    except (ValueError, ZeroDivisionError, OverflowError):
         raise InputError(f"--sigma {args.sigma:g} / --clip {args.clip:g}: the noise multiplier "
                          f"{args.sigma / args.clip:g} is outside the range the RDP accountant "
                          "can evaluate") from None
+    edge, upper = acc.edge_order, acc.upper_edge_order
     out = {"epsilon": eps, "delta": args.delta, "sigma": args.sigma, "clip": args.clip,
            "noise_multiplier": args.sigma / args.clip, "rounds": args.rounds,
            "sample_rate": 1.0, "accountant": "opacus.accountants.RDPAccountant",
-           "optimal_order_at_edge": edge}
+           "optimal_order": acc.optimal_order, "optimal_order_at_edge": edge,
+           "optimal_order_at_upper_edge": upper}
     if args.json:
         emit(out)
     else:
@@ -47,6 +51,9 @@ def cmd_privacy(args: argparse.Namespace) -> int:
         if edge:
             print("note: the optimal Renyi order is the smallest tried; the noise is too "
                   "small for a meaningful guarantee")
+        if upper:
+            print(f"note: the optimal Renyi order is the largest tried ({acc.optimal_order:g});"
+                  " the noise is so large that the true epsilon is smaller than this bound")
     return EXIT_OK
 
 
@@ -54,11 +61,26 @@ def cmd_privacy(args: argparse.Namespace) -> int:
 def cmd_study(args: argparse.Namespace) -> int:
     from fedrl.studies import byzantine_study, plot_byzantine
 
+    if getattr(args, "dry_run", False):
+        raise InputError("--dry-run: the synthetic Byzantine study trains nothing (it takes "
+                         "seconds); --dry-run applies with --training")
+    for option, value, low in (("--dim", args.dim, 1), ("--clients", args.clients, 2),
+                               ("--seeds", args.seeds, 1)):
+        if value < low:
+            raise InputError(f"{option} must be >= {low}, got {value}")
+    if not 1 <= args.byzantine < args.clients:
+        raise InputError(f"--byzantine must be in [1, --clients - 1] = [1, {args.clients - 1}],"
+                         f" got {args.byzantine}")
+    if args.spread < 0:
+        raise InputError(f"--spread must be >= 0 (a norm ratio), got {args.spread:g}")
     plot = args.plot or (str(Path(args.json).with_suffix(".png")) if args.json else None)
     if args.json:
         check_writable(args.json, "--json")
     if plot:
         check_writable(plot, "--plot" if args.plot else "--json (its .png beside it)")
+        if args.json and Path(plot).resolve() == Path(args.json).resolve():
+            raise InputError(f"--json {args.json} and the figure would be the same file; "
+                             "give --plot PNG or a --json path that does not end in .png")
     try:
         out = byzantine_study(dim=args.dim, clients=args.clients, byzantine=args.byzantine,
                               seeds=args.seeds, spread=args.spread, seed=args.seed)

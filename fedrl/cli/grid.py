@@ -16,6 +16,8 @@ from fedrl.cli.common import (
     load,
     pairs,
     require_at_least,
+    require_branch_rows,
+    require_buses,
     require_positive,
     solver_output_to_stderr,
     voltage_band,
@@ -184,6 +186,9 @@ def cmd_opf(args: argparse.Namespace) -> int:
     if args.plot:
         check_writable(args.plot, "--plot")
     case = load(args.case)
+    require_branch_rows(case, dfacts, "--dfacts")
+    require_buses(case, bes_set, "--bes")
+    require_buses(case, export, "--export")
     devices = [DFactsLine(row, dx_min=min(dx, 0.0), dx_max=max(dx, 0.0))
                for row, dx in dfacts.items()]
     units = [BESUnit(int(bus), e_mwh=args.bes_mwh, p_mw=args.bes_pmax) for bus in bes_set]

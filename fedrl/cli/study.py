@@ -16,7 +16,9 @@ from fedrl.cli.common import (
     InputError,
     check_writable,
     finite_float,
+    items,
     json_safe,
+    writable_folder,
 )
 
 HELP = {
@@ -37,11 +39,10 @@ def _settings(args: argparse.Namespace):
     from fedrl.studies.paper import Settings
     from fedrl.train.config import PRESETS
 
-    presets = tuple(p.strip() for p in args.presets.split(",") if p.strip())
+    presets = tuple(items(args.presets, "--presets"))
     bad = [p for p in presets if p not in PRESETS]
-    if not presets or bad:
-        raise InputError(f"--presets: {', '.join(bad) or 'none given'}; known: "
-                         f"{', '.join(PRESETS)}")
+    if bad:
+        raise InputError(f"--presets: {', '.join(bad)}; known: {', '.join(PRESETS)}")
     for name, v, lo in (("--seeds", args.seeds, 1), ("--rounds", args.rounds, 1),
                         ("--episodes", args.episodes, 1),
                         ("--transfer-rounds", args.transfer_rounds, 0)):
@@ -77,12 +78,7 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
     if args.study == "byzantine" and args.json:
         check_writable(args.json, "--json")          # before the training runs, not after
     root = args.root
-    try:
-        os.makedirs(root, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"--root {root}: {exc.strerror}") from None
-    if not os.access(root, os.W_OK):
-        raise InputError(f"--root {root}: not writable")
+    writable_folder(root, "--root", create=not args.dry_run)   # a dry run makes nothing
     # the default splits the cores between the runs training side by side
     envs = args.envs if args.envs is not None else (
         auto_envs(6) if args.jobs == 1 else max(1, (os.cpu_count() or 1) // args.jobs))

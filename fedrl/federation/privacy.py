@@ -24,6 +24,9 @@ import numpy as np
 
 # the Renyi orders Opacus' RDPAccountant searches (its DEFAULT_ALPHAS)
 RDP_ORDERS = [1 + x / 10.0 for x in range(1, 100)] + list(range(12, 64))
+# tried only when the optimum is RDP_ORDERS' largest (very large noise: the optimal order grows
+# like z sqrt(2 ln(1/delta))), so that every epsilon with an interior optimum stays as it was
+RDP_ORDERS_HIGH = [float(round(64 * 1.25 ** k)) for k in range(1, 36)]
 
 
 @functools.lru_cache(maxsize=1)
@@ -85,6 +88,8 @@ class PrivacyAccountant:
         self.history: list[tuple[float, float, int]] = []   # (noise multiplier, q, rounds)
         self.rounds = 0
         self.edge_order = False
+        self.upper_edge_order = False
+        self.optimal_order: float | None = None
         _rdp_analysis()                       # fail early if opacus is missing
 
     def step(self, sigma: float, c: float, rounds: int = 1, sample_rate: float = 1.0) -> None:
@@ -98,6 +103,8 @@ class PrivacyAccountant:
         if not 0 < sample_rate <= 1:
             raise ValueError(f"sample_rate must be in (0, 1], got {sample_rate}")
         z = sigma / c
+        if not np.isfinite(z):
+            raise ValueError(f"the noise multiplier sigma / C = {sigma:g} / {c:g} overflows")
         hist = self.history
         if hist and hist[-1][0] == z and hist[-1][1] == sample_rate:
             hist[-1] = (z, sample_rate, hist[-1][2] + rounds)
@@ -106,21 +113,36 @@ class PrivacyAccountant:
         self.rounds += rounds
 
     def epsilon(self, delta: float) -> float:
-        """Cumulative epsilon at ``delta``. ``edge_order`` tells afterwards whether the
-        optimal Renyi order was the smallest one tried (the bound may then be loose: the
-        noise is far too small for a meaningful guarantee)."""
+        """Cumulative epsilon at ``delta``. Afterwards ``optimal_order`` is the Renyi order
+        that gave it, ``edge_order`` tells whether that was the smallest one tried (the noise
+        is far too small for a meaningful guarantee) and ``upper_edge_order`` whether it was
+        the largest even of :data:`RDP_ORDERS_HIGH` (the noise is so large that the true
+        epsilon is smaller than the one returned)."""
         if not 0 < delta < 1:
             raise ValueError(f"delta must be in (0, 1), got {delta}")
         if self.rounds == 0:
             return 0.0
+        eps, order, smallest = self._spent(RDP_ORDERS, delta)
+        orders = RDP_ORDERS
+        if order == RDP_ORDERS[-1]:
+            orders = RDP_ORDERS + RDP_ORDERS_HIGH
+            eps, order, smallest = self._spent(orders, delta)
+        self.edge_order = smallest
+        self.upper_edge_order = bool(order == orders[-1])
+        self.optimal_order = float(order)
+        # the conversion can dip below 0 at huge orders (noise so large that nothing leaks):
+        # (eps < 0, delta)-DP implies (0, delta)-DP, which is what is reported
+        return max(float(eps), 0.0)
+
+    def _spent(self, orders: list[float], delta: float) -> tuple[float, float, bool]:
+        """``(epsilon, optimal order, whether Opacus warned it was the smallest)``."""
         rdp_mod = _rdp_analysis()
-        rdp = sum(rdp_mod.compute_rdp(q=q, noise_multiplier=z, steps=n, orders=RDP_ORDERS)
+        rdp = sum(rdp_mod.compute_rdp(q=q, noise_multiplier=z, steps=n, orders=orders)
                   for z, q, n in self.history)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            eps, _ = rdp_mod.get_privacy_spent(orders=RDP_ORDERS, rdp=rdp, delta=delta)
-        self.edge_order = any("smallest alpha" in str(w.message) for w in caught)
-        return float(eps)
+            eps, order = rdp_mod.get_privacy_spent(orders=orders, rdp=rdp, delta=delta)
+        return eps, order, any("smallest alpha" in str(w.message) for w in caught)
 
     def state_dict(self) -> dict:
         return {"history": [list(h) for h in self.history], "rounds": self.rounds}
