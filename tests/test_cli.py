@@ -298,6 +298,9 @@ def test_simulate_json_contract(capsys):
                 "mean_abs_imbalance_mw", "shed_mwh", "mtd_effort"):
         assert key in d["metrics"]["mean"] and key in d["metrics"]["mg_1"]
     assert d["metrics"]["mean"]["mtd_effort"] == pytest.approx(1.0)    # every device at 20 %
+    mgs = [k for k in d["metrics"] if k != "mean"]
+    assert d["metrics"]["mean"]["confusion"] == {
+        k: sum(d["metrics"][a]["confusion"][k] for a in mgs) for k in ("tp", "fp", "fn", "tn")}
     assert {"events", "open_events"} <= set(d["islanding"])
 
 

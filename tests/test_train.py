@@ -274,14 +274,20 @@ def test_train_and_evaluate_end_to_end(capsys, tmp_path):
         assert (out / f).exists(), f
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0, 1] and all("mean_reward" in r for r in rows)
+    for r in rows:                      # counts in the mean row are the MGs' sums
+        for k in ("tp", "fp", "fn", "tn", "islanding_events"):
+            assert r["mean"][k] == sum(c[k] for c in r["clients"].values()), k
     assert len(list((out / "checkpoints").glob("round_*.pt"))) == 2
     code, text, _ = run(capsys, "evaluate", str(out), "--episodes", "1", "--json")
     d = json.loads(text)
     for p in ("trained", "zero", "random", "max_mtd", "eta_rule"):
         for key in ("mean_reward", "step_recall", "stealthy_burst_recall",
                     "sparse_burst_recall", "precision", "mean_fpr", "eta_q", "delta_cost_pct",
-                    "shed_mwh", "islanding", "per_mg"):
+                    "shed_mwh", "islanding", "per_mg", "confusion"):
             assert key in d["policies"][p], (p, key)
+        per = d["policies"][p]["per_mg"].values()
+        assert d["policies"][p]["confusion"] == {k: sum(m["confusion"][k] for m in per)
+                                                 for k in ("tp", "fp", "fn", "tn")}
     assert set(d["policies"]["trained"]["per_mg"]) == {"mg_1", "mg_2", "mg_3", "mg_4"}
 
 

@@ -139,6 +139,9 @@ def summarize(log: list[dict], agents: list[str], dt_h: float,
         out[a] = rec
     keys = [k for k, v in out[agents[0]].items() if isinstance(v, float)]
     out["mean"] = {k: float(np.nanmean([out[a][k] for a in agents])) for k in keys}
+    # the cluster's confusion matrix: every MG's steps counted together
+    out["mean"]["confusion"] = {k: int(sum(out[a]["confusion"][k] for a in agents))
+                                for k in ("tp", "fp", "fn", "tn")}
     return out
 
 

@@ -196,6 +196,9 @@ def merge_row(row: dict, per: Mapping[str, dict], ppo_stats: Mapping[str, dict],
     first = next(iter(per.values()), {})
     keys = [k for k, v in first.items() if isinstance(v, float)]
     mean = {k: float(np.nanmean([p[k] for p in per.values()])) for k in keys}
+    # counts (tp/fp/fn/tn, islanding events) are summed over the MGs, not averaged
+    counts = [k for k, v in first.items() if isinstance(v, int) and not isinstance(v, bool)]
+    mean.update({k: int(sum(p[k] for p in per.values())) for k in counts})
     if "fpr" in mean:
         mean["mean_fpr"] = mean["fpr"]
     order = list(agg.get("clients", per))
