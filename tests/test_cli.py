@@ -497,3 +497,15 @@ def test_help_and_the_cli_import_no_numerical_library():
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.strip().splitlines()
     assert lines[-2:] == ["[]", "False False"], proc.stdout
+
+
+def test_an_unconverged_power_flow_exits_3_with_status_and_error_in_its_json(capsys):
+    code, out, _ = run(capsys, "pf", "case30", "--max-iter", "1", "--json")
+    d = json.loads(out)
+    assert code == 3 and d["status"] == "not_converged" and not d["converged"]
+    assert "--max-iter 1" in d["error"]
+    code, out, _ = run(capsys, "pf", "case30", "--json")
+    assert code == 0 and json.loads(out)["status"] == "converged"
+    assert "error" not in json.loads(out)
+    code, _, err = run(capsys, "pf", "")
+    assert code == 2 and "CASE is empty" in err

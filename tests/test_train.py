@@ -224,7 +224,9 @@ def run(capsys, *argv):
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["train", "--rounds", "0"], "rounds must be >= 1"),
+    (["train", "--rounds", "0"], "rounds must be an integer >= 1, got 0"),
+    (["train", "--byz-attack", "ipm"], "--byz-attack needs --byzantine K"),
+    (["train", "--byz-start", "3"], "--byz-start needs --byzantine K"),
     (["train", "--dp-sigma", "-0.1"], "dp-sigma"),
     (["train", "--episodes", "3", "--envs", "2"], "multiple of envs"),
     (["train", "--byzantine", "5"], "byzantine"),

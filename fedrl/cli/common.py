@@ -156,7 +156,12 @@ def require_at_least(value: int, option: str, low: int) -> None:
 
 
 def load(case: str):
+    """A bundled case by name or a MATPOWER file by path (an empty name refused here, not
+    read as the current folder)."""
     from gridopt import load_case
+    if not case.strip():
+        raise InputError("CASE is empty: give a bundled case (case30, case118) or a MATPOWER "
+                         ".m file")
     return load_case(case)
 
 

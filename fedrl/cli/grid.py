@@ -43,7 +43,11 @@ def cmd_pf(args: argparse.Namespace) -> int:
     branches = _branch_table(case, net, res)
     if args.json:
         emit({
-            "case": case.name, "converged": bool(res.converged), "iterations": res.iterations,
+            "case": case.name, "status": "converged" if res.converged else "not_converged",
+            **({} if res.converged else {"error": f"the Newton iterations did not converge in "
+                                                  f"{res.iterations} (--max-iter "
+                                                  f"{args.max_iter}, --tol {args.tol:g})"}),
+            "converged": bool(res.converged), "iterations": res.iterations,
             "mismatch": float(res.mismatch), "bus": res.bus.tolist(), "vm": res.vm.tolist(),
             "va_deg": res.va_deg.tolist(), "pg": res.pg.tolist(), "qg": res.qg.tolist(),
             "pf": res.pf.tolist(), "qf": res.qf.tolist(), "pt": res.pt.tolist(),
@@ -349,7 +353,8 @@ def add_parsers(sub) -> None:
                         description="AC power flow with MATPOWER's runpf defaults: start from "
                                     "the case's voltages, generator set-points from the case, "
                                     "no Q-limit enforcement unless asked.")
-    pf.add_argument("case", metavar="CASE")
+    pf.add_argument("case", metavar="CASE",
+                    help="a bundled case (case30, case118) or a MATPOWER .m file")
     pf.add_argument("--json", action="store_true", help="print one JSON object")
     pf.add_argument("--enforce-q-limits", action="store_true",
                     help="convert generators that hit a Q limit to PQ and re-solve")
@@ -364,11 +369,14 @@ def add_parsers(sub) -> None:
                     "an AC power flow. Shedding and line overloads are soft (priced); the "
                     "result shows them.",
         epilog="Example: brfed opf case30 --dfacts 10=0.1,15=-0.2 --bes 10=1.5 --export 22=5")
-    op.add_argument("case", metavar="CASE")
+    op.add_argument("case", metavar="CASE",
+                    help="a bundled case (case30, case118) or a MATPOWER .m file")
     op.add_argument("--formulation", choices=("dc", "socp"), default="dc",
                     help="dc (B-theta QP) or socp (Jabr W-space relaxation); default dc")
     op.add_argument("--solver", default=None,
-                    help="cvxpy solver name (default OSQP for dc, CLARABEL for socp)")
+                    help="cvxpy solver name (default: for dc OSQP when every dispatchable "
+                         "generator's cost is strictly quadratic, CLARABEL otherwise; for socp "
+                         "CLARABEL)")
     op.add_argument("--dfacts", metavar="BR=DX,...",
                     help="D-FACTS changes: BR the 1-based branch row, DX the reactance change "
                          "as a fraction of x0 (x = x0 (1 + DX))")

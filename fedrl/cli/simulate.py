@@ -124,15 +124,18 @@ def add_parsers(sub) -> None:
                     "attack bursts: a per-step table of attacks, detector flags, islanding, "
                     "the import imbalance and rewards, then detection metrics, costs and "
                     "islanding statistics per microgrid.",
-        epilog="Policies: zero (no action, no MTD), max_mtd (every D-FACTS device at +-20 %% "
+        epilog="Policies: zero (no action, no MTD), max_mtd (every D-FACTS device at +-20 % "
                "with random signs every step), random (uniform over the action spaces), "
                "eta_rule (maximal MTD while the anomaly score exceeds 0.2, islanding while it "
                "exceeds 0.5), oracle_island / oracle_island_mtd (island exactly during "
                "attacks, reading the attack schedule: an upper bound), island_always.")
-    si.add_argument("--preset", choices=("ieee30", "ieee118"), default="ieee30")
+    si.add_argument("--preset", choices=("ieee30", "ieee118"), default="ieee30",
+                    help="the microgrid cluster: four MGs cut from IEEE 30 or 118 (ieee30)")
     si.add_argument("--steps", type=int, default=96, help="steps to run (96 = two days)")
-    si.add_argument("--policy", choices=POLICIES, default="zero")
-    si.add_argument("--seed", type=seed, default=0)
+    si.add_argument("--policy", choices=POLICIES, default="zero",
+                    help="the scripted defender (zero; see below)")
+    si.add_argument("--seed", type=seed, default=0,
+                    help="seed of the loads, the attack bursts and the policy (0)")
     si.add_argument("--warmup", type=int, default=None,
                     help="detector calibration steps (default: the preset's, 200 / 280)")
     si.add_argument("--plot", metavar="PNG",

@@ -40,6 +40,10 @@ def _config(args: argparse.Namespace):
         raise InputError(str(exc)) from None
     except (OSError, ValueError) as exc:
         raise InputError(f"--config {args.config}: {exc}") from None
+    for option in ("byz_attack", "byz_start"):       # would be ignored without a word
+        if option in given and cfg.byzantine == 0:
+            raise InputError(f"--{option.replace('_', '-')} needs --byzantine K (K >= 1 "
+                             "Byzantine clients); without it no client attacks")
     if "envs" not in given and not args.config:
         cfg.envs = auto_envs(cfg.episodes)
     return cfg, given
@@ -374,7 +378,7 @@ def add_parsers(sub) -> None:
     ev = sub.add_parser(
         "evaluate", help="evaluate a trained run against the baselines",
         description="Run the trained defender (its mean action) and the scripted baselines "
-                    "(zero: no MTD; random; max_mtd: every D-FACTS device at +-20 %% every "
+                    "(zero: no MTD; random; max_mtd: every D-FACTS device at +-20 % every "
                     "step; eta_rule: MTD and islanding while the anomaly score is high) on "
                     "the same held-out episodes: per-MG detection metrics, cost increment, "
                     "shed energy and islanding statistics.")

@@ -105,11 +105,11 @@ class TrainConfig:
         need(self.byz_attack in BYZ_ATTACKS, f"byz-attack must be one of "
                                              f"{', '.join(BYZ_ATTACKS)}, got {self.byz_attack!r}")
         need(isinstance(self.rounds, int) and self.rounds >= 1,
-             f"rounds must be >= 1, got {self.rounds}")
+             f"rounds must be an integer >= 1, got {self.rounds!r}")
         need(isinstance(self.episodes, int) and self.episodes >= 1,
-             f"episodes must be >= 1, got {self.episodes}")
-        need(isinstance(self.envs, int) and self.envs >= 1, f"envs must be >= 1, got "
-                                                            f"{self.envs}")
+             f"episodes must be an integer >= 1, got {self.episodes!r}")
+        need(isinstance(self.envs, int) and self.envs >= 1, f"envs must be an integer >= 1, "
+                                                            f"got {self.envs!r}")
         need(self.episodes % self.envs == 0,
              f"episodes ({self.episodes}) must be a multiple of envs ({self.envs}): every "
              "copy runs the same number of episodes")
