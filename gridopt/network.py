@@ -335,6 +335,8 @@ class Admittances:
         if x.shape != self.x.shape:
             raise NetworkError(f"x has {x.size} entries, the network {self.x.size} in-service "
                                "branches")
+        if np.array_equal(x, self.x):          # nothing moved: no kernel call (nor its load,
+            return False                       # a one-shot power flow's largest cost)
         nl = net.n_branch
         kernel = branch_refill_kernel()
         if kernel is not None:
