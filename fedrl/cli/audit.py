@@ -37,14 +37,16 @@ def cmd_audit(args: argparse.Namespace) -> int:
         if value is not None and args.attack not in attacks:
             raise InputError(f"{option} applies to --attack {' or '.join(attacks)} only, not "
                              f"--attack {args.attack}")
-    tau = 0.1 if args.tau is None else args.tau
-    rho = 0.1 if args.rho is None else args.rho
-    scale = 0.02 if args.scale is None else args.scale
-    if not -1.0 < tau <= TAU_MAX:
+    # only the options given reach run_audit: its own defaults stand for the others
+    given = {k: getattr(args, k) for k in ("tau", "rho", "scale") if getattr(args, k) is not None}
+    if not -1.0 < given.get("tau", 0.0) <= TAU_MAX:
         raise InputError(f"--tau must be in (-1, {TAU_MAX:g}] (loads stay positive; at most "
-                         f"{TAU_MAX + 1:g} times their level), got {tau:g}")
-    if not 0.0 < rho <= 1.0:
-        raise InputError(f"--rho must be in (0, 1] (a fraction of the channels), got {rho:g}")
+                         f"{TAU_MAX + 1:g} times their level), got {args.tau:g}")
+    if not 0.0 < given.get("rho", 1.0) <= 1.0:
+        raise InputError(f"--rho must be in (0, 1] (a fraction of the channels), got "
+                         f"{args.rho:g}")
+    if given.get("scale", 0.0) < 0:
+        raise InputError(f"--scale must be >= 0 (a standard deviation), got {args.scale:g}")
     require_branch_rows(case, dfacts, "--dfacts")
     targets = None
     if args.targets is not None:
@@ -57,8 +59,6 @@ def cmd_audit(args: argparse.Namespace) -> int:
         raise InputError(f"--alpha must be in (0, 1), got {args.alpha}")
     if args.trials < 1:
         raise InputError("--trials must be >= 1")
-    if scale < 0:
-        raise InputError(f"--scale must be >= 0 (a standard deviation), got {scale:g}")
     if args.sigma is not None and args.sigma <= 0:
         raise InputError("--sigma must be positive")
     if args.accuracy is not None and not args.accuracy > 0:
@@ -74,9 +74,8 @@ def cmd_audit(args: argparse.Namespace) -> int:
     tie_bus, tie_mw = next(iter(tie.items())) if tie else (None, 0.0)
     out = run_audit(case, dfacts={r - 1: dx for r, dx in dfacts.items()}, attack=args.attack,
                     knowledge=args.knowledge, model=args.model, alpha=args.alpha,
-                    trials=args.trials, seed=args.seed, sigma=args.sigma, scale=scale,
-                    rho=rho, targets=targets, tau=tau, tie_bus=tie_bus,
-                    tie_mw=tie_mw, accuracy=args.accuracy)
+                    trials=args.trials, seed=args.seed, sigma=args.sigma, targets=targets,
+                    tie_bus=tie_bus, tie_mw=tie_mw, accuracy=args.accuracy, **given)
     if args.json:
         emit(out)
         return EXIT_OK

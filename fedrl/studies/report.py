@@ -19,7 +19,7 @@ class SeedStat(tuple):
 
 def mean_std(values) -> SeedStat:
     """Mean and (population) standard deviation over seeds, NaN-aware; (nan, nan) if empty."""
-    raw = [x for x in values]
+    raw = list(values)
     v = np.asarray([x for x in raw if x is not None], float)
     v = v[np.isfinite(v)]
     out = SeedStat((float("nan"), float("nan")) if v.size == 0
