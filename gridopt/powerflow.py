@@ -19,18 +19,20 @@ from __future__ import annotations
 import threading
 import weakref
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from gridopt import fastnewton, idx
+from gridopt import idx
 from gridopt.cases.case import Case
 from gridopt.errors import NetworkError
-from gridopt.fastlu import AVAILABLE as FAST_LU
-from gridopt.fastlu import PIVOT_RTOL, FixedPatternLU
 from gridopt.network import Admittances, BusTypes, Network, bus_types
 from gridopt.sparse_util import matvec
+
+if TYPE_CHECKING:
+    from gridopt.fastlu import FixedPatternLU
 
 
 class NewtonRaphson:
@@ -73,9 +75,14 @@ class NewtonRaphson:
         self._indices = jr[order].astype(np.int32)
         self._indptr = np.r_[0, np.cumsum(np.bincount(jc, minlength=self.n))].astype(np.int32)
         self.lu: FixedPatternLU | None = None
-        if fast_lu and FAST_LU and self.n:
-            self.lu = FixedPatternLU(self._indptr.astype(np.int64),
-                                     self._indices.astype(np.int64), self.n)
+        if fast_lu and self.n:
+            # the compiled LU and loop are imported here, not with the module: a solver built
+            # with fast_lu=False (a one-shot power flow) never imports numba
+            from gridopt import fastlu
+            if fastlu.AVAILABLE:
+                self.lu = fastlu.FixedPatternLU(self._indptr.astype(np.int64),
+                                                self._indices.astype(np.int64), self.n)
+                self._pivot_rtol = fastlu.PIVOT_RTOL
         self.fallbacks = 0            # factorisations that needed SuperLU's pivoting
         self.compiled_loop = True     # iterate in gridopt.fastnewton while no pivoting is needed
 
@@ -119,20 +126,24 @@ class NewtonRaphson:
         partial pivoting (a guard against an inaccurate factorisation near voltage collapse).
         """
         v = v0.astype(complex).copy()
-        if self.lu is not None and self.compiled_loop and fastnewton.newton is not None:
-            lu = self.lu
-            status, it, norm = fastnewton.newton(
-                ybus.indptr, ybus.indices, ybus.data, self.net.ybus_rows, self.net.ybus_diag,
-                v, np.asarray(sbus, complex), self.pvpq, self.pq, self._gather, lu.order,
-                lu.perm, lu.a_indptr, lu.a_indices, lu.l_indptr, lu.l_indices, lu.l_data,
-                lu.u_indptr, lu.u_indices, lu.u_data, lu.work, PIVOT_RTOL, tol, max_iter,
-                fastnewton.STEP_RTOL)
-            if status == fastnewton.DONE:
-                return v, norm <= tol, it, norm
-            if status == fastnewton.NOT_FINITE:
-                return v, False, it, np.inf
-            # a refused pivot or a step that did not help: finish with partial pivoting
-            return self._iterate(ybus, sbus, v, tol, max_iter, it, pivot_first=True)
+        if self.lu is not None and self.compiled_loop:
+            # imported with the LU in __init__; looked up here rather than kept on self (a
+            # module attribute would make the solver unpicklable)
+            from gridopt import fastnewton
+            if fastnewton.newton is not None:
+                lu = self.lu
+                status, it, norm = fastnewton.newton(
+                    ybus.indptr, ybus.indices, ybus.data, self.net.ybus_rows,
+                    self.net.ybus_diag, v, np.asarray(sbus, complex), self.pvpq, self.pq,
+                    self._gather, lu.order, lu.perm, lu.a_indptr, lu.a_indices, lu.l_indptr,
+                    lu.l_indices, lu.l_data, lu.u_indptr, lu.u_indices, lu.u_data, lu.work,
+                    self._pivot_rtol, tol, max_iter, fastnewton.STEP_RTOL)
+                if status == fastnewton.DONE:
+                    return v, norm <= tol, it, norm
+                if status == fastnewton.NOT_FINITE:
+                    return v, False, it, np.inf
+                # a refused pivot or a step that did not help: finish with partial pivoting
+                return self._iterate(ybus, sbus, v, tol, max_iter, it, pivot_first=True)
         return self._iterate(ybus, sbus, v, tol, max_iter, 0)
 
     def _iterate(self, ybus: sp.csr_matrix, sbus: np.ndarray, v: np.ndarray, tol: float,
@@ -216,10 +227,17 @@ class ACPowerFlow:
 
     ``solve`` takes generator set-points and loads (p.u., in-service order) and optionally new
     reactances; nothing but value arrays is recomputed between calls with the same bus types.
+
+    ``compiled`` chooses the Newton loop: numba's (:mod:`gridopt.fastnewton` with the
+    fixed-pattern LU, ~5x faster per solve) or numpy's with SuperLU. The compiled kernels cost
+    ~0.3 s of CPU to load once per process, more than they save in a process that solves once
+    (measured on MATPOWER's cases up to 9241 buses, ``benchmarks/bench_cli.py``): ``brfed pf``
+    uses ``compiled=False``. The two agree to ~1e-13 p.u. and in their iteration counts.
     """
 
-    def __init__(self, network: Network) -> None:
+    def __init__(self, network: Network, *, compiled: bool = True) -> None:
         self.net = network
+        self.compiled = compiled
         self._nr: dict[tuple, NewtonRaphson] = {}
         self._types: dict[tuple, BusTypes] = {}
         self._masks: dict[tuple, np.ndarray] = {}
@@ -229,7 +247,7 @@ class ACPowerFlow:
     def _solver(self, types: BusTypes) -> NewtonRaphson:
         key = (types.ref.tobytes(), types.pv.tobytes())
         if key not in self._nr:
-            self._nr[key] = NewtonRaphson(self.net, types)
+            self._nr[key] = NewtonRaphson(self.net, types, fast_lu=self.compiled)
         return self._nr[key]
 
     def _with_reference(self, on: np.ndarray, ref_gen: int | None
@@ -549,16 +567,19 @@ def cached_power_flow(net: Network) -> tuple[ACPowerFlow, threading.Lock]:
 
 
 def run_ac_pf(case: Case | Network, *, enforce_q_limits: bool = False, tol: float = 1e-8,
-              max_iter: int = 10) -> PowerFlowResult:
+              max_iter: int = 10, compiled: bool = True) -> PowerFlowResult:
     """MATPOWER-style ``runpf`` on a case: its set-points, its voltages as the start.
 
     Given a :class:`~gridopt.network.Network`, the solver is cached for it
     (:func:`cached_power_flow`, rebuilt if the network's arrays were edited); given a
     :class:`Case`, a new network is built each call (a case's arrays may be edited between
-    calls, and a Network is a snapshot of its case's topology and branch data)."""
-    if not isinstance(case, Network):
-        return ACPowerFlow(Network(case)).solve(enforce_q_limits=enforce_q_limits, tol=tol,
-                                                max_iter=max_iter)
+    calls, and a Network is a snapshot of its case's topology and branch data).
+    ``compiled=False`` is for a process that solves once: numpy's Newton loop, no numba
+    loaded (see :class:`ACPowerFlow`), and nothing cached."""
+    if not isinstance(case, Network) or not compiled:
+        net = case if isinstance(case, Network) else Network(case)
+        return ACPowerFlow(net, compiled=compiled).solve(enforce_q_limits=enforce_q_limits,
+                                                         tol=tol, max_iter=max_iter)
     pf, lock = cached_power_flow(case)
     with lock:
         return pf.solve(enforce_q_limits=enforce_q_limits, tol=tol, max_iter=max_iter)

@@ -11,33 +11,22 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-try:
-    import numba
-except ImportError:                  # pragma: no cover - numba is a dependency
-    numba = None
-
 _MATVEC_DTYPES = (np.dtype(np.float64), np.dtype(np.complex128))
 
+# (csr kernel, csc kernel) from gridopt.matvec_kernel once loaded, () without numba: imported on
+# the first product, so that importing the grid core (a one-shot power flow) does not import numba
+_KERNELS: tuple | None = None
 
-if numba is not None:
-    @numba.njit(cache=True, nogil=True)
-    def _csr_matvec(indptr, indices, data, x, out):  # pragma: no cover - jitted
-        # scipy's csr_matvec, term for term: out[i] = sum over the row in storage order
-        for i in range(out.size):
-            acc = out[i]
-            for k in range(indptr[i], indptr[i + 1]):
-                acc += data[k] * x[indices[k]]
-            out[i] = acc
 
-    @numba.njit(cache=True, nogil=True)
-    def _csc_matvec(indptr, indices, data, x, out):  # pragma: no cover - jitted
-        # scipy's csc_matvec, term for term: column by column, scattered in storage order
-        for j in range(indptr.size - 1):
-            xj = x[j]
-            for k in range(indptr[j], indptr[j + 1]):
-                out[indices[k]] += data[k] * xj
-else:                                # pragma: no cover - numba is a dependency
-    _csr_matvec = _csc_matvec = None
+def _matvec_kernels() -> tuple:
+    global _KERNELS
+    if _KERNELS is None:
+        try:
+            from gridopt.matvec_kernel import csc_matvec, csr_matvec
+            _KERNELS = (csr_matvec, csc_matvec)
+        except ImportError:          # pragma: no cover - numba is a dependency
+            _KERNELS = ()
+    return _KERNELS
 
 
 def matvec(a: sp.spmatrix, x: np.ndarray) -> np.ndarray:
@@ -51,12 +40,14 @@ def matvec(a: sp.spmatrix, x: np.ndarray) -> np.ndarray:
     complex vector, a shape mismatch, no numba) is scipy's ``a @ x``, errors included.
     """
     fmt = a.format
-    if (_csr_matvec is not None and type(x) is np.ndarray and x.ndim == 1
+    if (type(x) is np.ndarray and x.ndim == 1
             and x.dtype == a.dtype and x.dtype in _MATVEC_DTYPES
             and x.shape[0] == a.shape[1] and fmt in ("csr", "csc")):
-        out = np.zeros(a.shape[0], x.dtype)
-        (_csr_matvec if fmt == "csr" else _csc_matvec)(a.indptr, a.indices, a.data, x, out)
-        return out
+        kernels = _KERNELS if _KERNELS is not None else _matvec_kernels()
+        if kernels:
+            out = np.zeros(a.shape[0], x.dtype)
+            kernels[fmt == "csc"](a.indptr, a.indices, a.data, x, out)
+            return out
     return a @ x
 
 

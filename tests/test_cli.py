@@ -499,6 +499,21 @@ def test_help_and_the_cli_import_no_numerical_library():
     assert lines[-2:] == ["[]", "False False"], proc.stdout
 
 
+def test_a_one_shot_power_flow_imports_no_numba():
+    """``brfed pf`` solves once: loading numba and its cached kernels (~0.6 s of CPU) would cost
+    more than the compiled loop saves, so the process never imports it."""
+    script = ("import sys, contextlib, io\n"
+              "import fedrl.cli\n"
+              "with contextlib.redirect_stdout(io.StringIO()):\n"
+              "    code = fedrl.cli.main(['pf', 'case118', '--json', '--enforce-q-limits'])\n"
+              "print(code, sorted(m for m in ('numba', 'llvmlite', 'cvxpy', 'torch')\n"
+              "                   if m in sys.modules))\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "0 []", proc.stdout
+
+
 def test_an_unconverged_power_flow_exits_3_with_status_and_error_in_its_json(capsys):
     code, out, _ = run(capsys, "pf", "case30", "--max-iter", "1", "--json")
     d = json.loads(out)

@@ -10,7 +10,7 @@ from conftest import matpower_case
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gridopt import ACPowerFlow, Network, load_case, powerflow, run_ac_pf
+from gridopt import ACPowerFlow, Network, fastlu, load_case, run_ac_pf
 from gridopt.fastlu import FixedPatternLU
 from gridopt.powerflow import NewtonRaphson
 
@@ -59,7 +59,7 @@ def test_power_flow_falls_back_to_superlu_when_a_pivot_is_refused(monkeypatch):
     case = load_case("case118")
     ref = run_ac_pf(case, tol=1e-12)
     monkeypatch.setattr(FixedPatternLU, "factor", lambda self, vals: False)
-    monkeypatch.setattr(powerflow, "PIVOT_RTOL", np.inf)
+    monkeypatch.setattr(fastlu, "PIVOT_RTOL", np.inf)
     pf = ACPowerFlow(Network(case))
     res = pf.solve(tol=1e-12)
     nr = next(iter(pf._nr.values()))

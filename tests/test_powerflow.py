@@ -26,6 +26,23 @@ def test_ac_pf_equals_pypower(name):
     assert np.max(np.abs(ours.qt - ref["branch"][:, 16])) < 1e-6
 
 
+@pytest.mark.parametrize("name", ["case30", "case118", "case300"])
+@pytest.mark.parametrize("enforce", [False, True])
+def test_the_one_shot_loop_gives_the_compiled_answer(name, enforce):
+    """``compiled=False`` (numpy's loop and SuperLU, what ``brfed pf`` runs) and the compiled
+    loop: the same iterations, the same answer to round-off, and no cached solver left."""
+    net = Network(matpower_case(name))
+    fast = run_ac_pf(net, enforce_q_limits=enforce, tol=1e-10)
+    slow = run_ac_pf(net, enforce_q_limits=enforce, tol=1e-10, compiled=False)
+    assert fast.converged and slow.converged and fast.iterations == slow.iterations
+    assert np.array_equal(fast.q_limited, slow.q_limited)
+    for a in ("vm", "va_deg", "pg", "qg", "pf", "qt"):
+        assert np.max(np.abs(getattr(fast, a) - getattr(slow, a))) < 1e-9, a
+    solver = ACPowerFlow(net, compiled=False)
+    solver.solve()
+    assert all(nr.lu is None for nr in solver._nr.values())
+
+
 def test_default_tolerance_is_runpf_and_bundled_cases_converge():
     for name in ("case30", "case118"):
         res = run_ac_pf(load_case(name))

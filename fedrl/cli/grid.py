@@ -37,8 +37,9 @@ def cmd_pf(args: argparse.Namespace) -> int:
         raise InputError(f"--max-iter must be <= {MAX_NEWTON_ITERATIONS}, got {args.max_iter}")
     case = load(args.case)
     net = Network(case)
+    # one solve per process: numpy's Newton loop, cheaper here than loading numba's kernels
     res = run_ac_pf(net, enforce_q_limits=args.enforce_q_limits, tol=args.tol,
-                    max_iter=args.max_iter)
+                    max_iter=args.max_iter, compiled=False)
     gens = _generator_table(case, net, res)
     branches = _branch_table(case, net, res)
     if args.json:
