@@ -322,3 +322,19 @@ def test_a_killed_run_resumes_and_matches_an_uninterrupted_one(tmp_path):
     a = [_strip(json.loads(x)) for x in (full / "metrics.jsonl").read_text().splitlines()]
     b = [_strip(json.loads(x)) for x in metrics.read_text().splitlines()]
     assert a == b
+
+
+def test_a_run_folder_records_versions_without_importing_them():
+    """``config.json``'s versions come from the package metadata: importing ``opacus`` for its
+    version ran its ``logging.basicConfig``, a root handler that printed every library's log
+    records a second time (each line of Flower's log appeared twice)."""
+    script = ("import logging, sys\n"
+              "from fedrl.train.runfolder import versions\n"
+              "v = versions()\n"
+              "print('opacus' in sys.modules, 'cvxpy' in sys.modules,\n"
+              "      len(logging.getLogger().handlers), v['opacus'] is not None,\n"
+              "      v['torch'].split('+')[0] == __import__('torch').__version__.split('+')[0])\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["False", "False", "0", "True", "True"], proc.stdout

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import io
 import os
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -58,11 +59,16 @@ def train_flower(cfg: TrainConfig, run: RunFolder | None, *, calibration: dict |
         min(rounds, cfg.rounds - strategy.done)
     client_app = make_client_app(state_root, calibration, mods)
     cpus = num_cpus or max(1, os.cpu_count() or 1)
-    run_simulation(make_server_app(strategy), client_app,
-                   num_supernodes=len(cfg.client_names()),
-                   backend_config={"client_resources": {"num_cpus": cpus, "num_gpus": 0.0},
-                                   "init_args": {"num_cpus": cpus, "num_gpus": 0,
-                                                 "include_dashboard": False}})
+    with warnings.catch_warnings():
+        # Ray's start-up tip about a future default for GPU visibility (the run asks for no GPU
+        # and keeps today's behaviour, GPUs hidden from the workers): not a problem of the run
+        warnings.filterwarnings("ignore", message="Tip: In future versions of Ray",
+                                category=FutureWarning)
+        run_simulation(make_server_app(strategy), client_app,
+                       num_supernodes=len(cfg.client_names()),
+                       backend_config={"client_resources": {"num_cpus": cpus, "num_gpus": 0.0},
+                                       "init_args": {"num_cpus": cpus, "num_gpus": 0,
+                                                     "include_dashboard": False}})
     if len(strategy.rows) != todo or strategy.server is None:
         raise RuntimeError(f"the Flower run stopped after {len(strategy.rows)} of the "
                            f"{todo} rounds asked for (see Flower's log above)")

@@ -47,21 +47,17 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 
 def versions() -> dict:
-    import numpy
-    import scipy
-    import torch
-    out = {"python": platform.python_version(), "numpy": numpy.__version__,
-           "scipy": scipy.__version__, "torch": torch.__version__}
-    for name in ("cvxpy", "clarabel", "pettingzoo", "gymnasium", "opacus"):
+    """The installed versions of the libraries a run's numbers depend on, read from the
+    package metadata: nothing is imported for it (importing ``opacus`` would run its
+    ``logging.basicConfig`` and print every library's log records twice, Flower's included)."""
+    from importlib.metadata import PackageNotFoundError, version
+    out: dict = {"python": platform.python_version()}
+    for name in ("numpy", "scipy", "torch", "cvxpy", "clarabel", "pettingzoo", "gymnasium",
+                 "opacus", "brfedmappo"):
         try:
-            out[name] = __import__(name).__version__
-        except Exception:                                   # pragma: no cover
+            out[name] = version(name)
+        except PackageNotFoundError:                        # pragma: no cover
             out[name] = None
-    try:
-        from importlib.metadata import version
-        out["brfedmappo"] = version("brfedmappo")
-    except Exception:                                       # pragma: no cover
-        out["brfedmappo"] = None
     return out
 
 
