@@ -18,12 +18,18 @@ Part 2, the loop a one-shot power flow should use: a process that loads a case a
 fixed-pattern LU: numba imported and its cached kernels loaded) and ``C = False`` (numpy's
 loop with SuperLU, no numba), on MATPOWER's case30 ... case9241pegase. The children write
 their voltages; the two answers are compared at every repetition (``max |dV|`` in p.u., a
-mismatch gets no ratio). ``solve_s`` is the power flow's own CPU time inside the child.
+mismatch gets no ratio). ``solve_s`` is the CPU time of the ``run_ac_pf`` call inside the
+child: for the compiled loop it includes importing numba and loading its cached kernels, which
+happen on that first call (that is the cost being compared).
+
+``bench_cli_596d87e.json`` is part 1 run on the commit before ``brfed pf`` left numba out
+(``--cases ""``: that commit has no ``compiled`` option), on the same machine the same hour.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -36,6 +42,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 TARGETS_CPU_S = {"brfed --help": 0.35, "brfed pf case118 --json": 1.0}
 CASES = ("case30", "case118", "case2869pegase", "case9241pegase")
+LOSSES_CASE118_MW = 132.863   # case118's AC losses, MW: pypower's runpf on the same data gives them
 V_TOL = 1e-9        # p.u.: the two loops stop at the same 1e-8 mismatch; round-off differs
 
 _CHILD = """
@@ -93,6 +100,13 @@ def cli_rows(repeat: int) -> dict:
                 "brfed pf case118 --json": brfed + ["pf", "case118", "--json"]}
     for cmd in commands.values():
         timed_process(cmd)                          # bytecode and caches written, untimed
+    # the timed command's answer: a converged power flow with the reference case's losses
+    out = subprocess.run(commands["brfed pf case118 --json"], capture_output=True, text=True,
+                         env=_env(), cwd=tempfile.gettempdir(), check=True).stdout
+    pf = json.loads(out)
+    if not pf["converged"] or abs(pf["losses_mw"] - LOSSES_CASE118_MW) > 1e-3:
+        raise RuntimeError(f"brfed pf case118 answered {pf['status']}, losses "
+                           f"{pf['losses_mw']} MW (expected {LOSSES_CASE118_MW})")
     cpu: dict = {k: [] for k in commands}
     wall: dict = {k: [] for k in commands}
     names = list(commands)

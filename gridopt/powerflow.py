@@ -41,9 +41,10 @@ class NewtonRaphson:
     The Jacobian ``[[dP/dVa, dP/dVm], [dQ/dVa, dQ/dVm]]`` (rows P at pv+pq, Q at pq; columns
     Va at pv+pq, Vm at pq) has the pattern of ``Ybus`` restricted to those rows and columns;
     it is laid out in CSC once, with a gather index that fills its values straight from
-    ``dS/dVa`` and ``dS/dVm`` on the ``Ybus`` pattern. The linear solve uses
-    :class:`~gridopt.fastlu.FixedPatternLU` (symbolic work done once) and falls back to SuperLU
-    with partial pivoting whenever a diagonal pivot is too small.
+    ``dS/dVa`` and ``dS/dVm`` on the ``Ybus`` pattern. With ``fast_lu`` (the default) the
+    iterations run in :mod:`gridopt.fastnewton` with :class:`~gridopt.fastlu.FixedPatternLU`
+    (symbolic work done once) and fall back to SuperLU with partial pivoting whenever a diagonal
+    pivot is too small; without it they run in numpy with SuperLU, and numba is not loaded.
     """
 
     def __init__(self, network: Network, types: BusTypes, *, fast_lu: bool = True) -> None:
@@ -82,7 +83,6 @@ class NewtonRaphson:
             if fastlu.AVAILABLE:
                 self.lu = fastlu.FixedPatternLU(self._indptr.astype(np.int64),
                                                 self._indices.astype(np.int64), self.n)
-                self._pivot_rtol = fastlu.PIVOT_RTOL
         self.fallbacks = 0            # factorisations that needed SuperLU's pivoting
         self.compiled_loop = True     # iterate in gridopt.fastnewton while no pivoting is needed
 
@@ -129,7 +129,7 @@ class NewtonRaphson:
         if self.lu is not None and self.compiled_loop:
             # imported with the LU in __init__; looked up here rather than kept on self (a
             # module attribute would make the solver unpicklable)
-            from gridopt import fastnewton
+            from gridopt import fastlu, fastnewton
             if fastnewton.newton is not None:
                 lu = self.lu
                 status, it, norm = fastnewton.newton(
@@ -137,7 +137,7 @@ class NewtonRaphson:
                     self.net.ybus_diag, v, np.asarray(sbus, complex), self.pvpq, self.pq,
                     self._gather, lu.order, lu.perm, lu.a_indptr, lu.a_indices, lu.l_indptr,
                     lu.l_indices, lu.l_data, lu.u_indptr, lu.u_indices, lu.u_data, lu.work,
-                    self._pivot_rtol, tol, max_iter, fastnewton.STEP_RTOL)
+                    fastlu.PIVOT_RTOL, tol, max_iter, fastnewton.STEP_RTOL)
                 if status == fastnewton.DONE:
                     return v, norm <= tol, it, norm
                 if status == fastnewton.NOT_FINITE:
@@ -228,12 +228,18 @@ class ACPowerFlow:
     ``solve`` takes generator set-points and loads (p.u., in-service order) and optionally new
     reactances; nothing but value arrays is recomputed between calls with the same bus types.
 
-    ``compiled`` chooses the Newton loop: numba's (:mod:`gridopt.fastnewton` with the
-    fixed-pattern LU, ~5x faster per solve) or numpy's with SuperLU. The compiled kernels cost
-    ~0.3 s of CPU to load once per process, more than they save in a process that solves once
-    (measured on MATPOWER's cases up to 9241 buses, ``benchmarks/bench_cli.py``): ``brfed pf``
-    uses ``compiled=False``. The two agree to ~1e-13 p.u. and in their iteration counts.
+    ``compiled`` chooses the Newton loop of :meth:`solve` (it is ``NewtonRaphson``'s
+    ``fast_lu``): numba's (:mod:`gridopt.fastnewton` with the fixed-pattern LU, 4-7x faster per
+    solve) or numpy's with SuperLU. A process that loads numba and the cached kernels for the
+    compiled loop spends 0.6-0.8 s more CPU, more than that loop saves in a process that
+    solves once (``benchmarks/bench_cli.py``: case30, case118, case2869pegase and
+    case9241pegase): ``brfed pf`` uses ``compiled=False``. The two loops take the same
+    iterations and agree to within 1e-12 p.u. ``compiled`` selects the Newton loop only:
+    :meth:`check` (the OPF's AC check, a hot path) also computes its branch flows with the
+    compiled mat-vec kernel, which loads numba either way.
     """
+
+    compiled: bool = True           # class default: solvers pickled before the option existed
 
     def __init__(self, network: Network, *, compiled: bool = True) -> None:
         self.net = network

@@ -28,19 +28,27 @@ def test_ac_pf_equals_pypower(name):
 
 @pytest.mark.parametrize("name", ["case30", "case118", "case300"])
 @pytest.mark.parametrize("enforce", [False, True])
-def test_the_one_shot_loop_gives_the_compiled_answer(name, enforce):
+def test_the_one_shot_loop_gives_the_compiled_answer(name, enforce, monkeypatch):
     """``compiled=False`` (numpy's loop and SuperLU, what ``brfed pf`` runs) and the compiled
-    loop: the same iterations, the same answer to round-off, and no cached solver left."""
+    loop: the same iterations, the same answer to round-off; the one-shot call neither enters
+    the compiled loop nor leaves a cached solver behind."""
+    from gridopt import fastnewton, powerflow
+
     net = Network(matpower_case(name))
+
+    def refuse(*args):
+        raise AssertionError("compiled=False entered the compiled Newton loop")
+    with monkeypatch.context() as m:
+        m.setattr(fastnewton, "newton", refuse)
+        slow = run_ac_pf(net, enforce_q_limits=enforce, tol=1e-10, compiled=False)
+    assert net not in powerflow._CACHE
     fast = run_ac_pf(net, enforce_q_limits=enforce, tol=1e-10)
-    slow = run_ac_pf(net, enforce_q_limits=enforce, tol=1e-10, compiled=False)
+    solver, _ = powerflow.cached_power_flow(net)
+    assert all(nr.lu is not None and nr.fallbacks == 0 for nr in solver._nr.values())
     assert fast.converged and slow.converged and fast.iterations == slow.iterations
     assert np.array_equal(fast.q_limited, slow.q_limited)
     for a in ("vm", "va_deg", "pg", "qg", "pf", "qt"):
         assert np.max(np.abs(getattr(fast, a) - getattr(slow, a))) < 1e-9, a
-    solver = ACPowerFlow(net, compiled=False)
-    solver.solve()
-    assert all(nr.lu is None for nr in solver._nr.values())
 
 
 def test_default_tolerance_is_runpf_and_bundled_cases_converge():
