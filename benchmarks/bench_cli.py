@@ -23,7 +23,7 @@ child: for the compiled loop it includes importing numba and loading its cached 
 happen on that first call (that is the cost being compared).
 
 ``bench_cli_596d87e.json`` is part 1 run on the commit before ``brfed pf`` left numba out
-(``--cases ""``: that commit has no ``compiled`` option), on the same machine the same hour.
+(``--cases ""``: that commit has no ``compiled`` option), on the same machine minutes apart.
 """
 
 from __future__ import annotations

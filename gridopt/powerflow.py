@@ -231,7 +231,7 @@ class ACPowerFlow:
     ``compiled`` chooses the Newton loop of :meth:`solve` (it is ``NewtonRaphson``'s
     ``fast_lu``): numba's (:mod:`gridopt.fastnewton` with the fixed-pattern LU, 4-7x faster per
     solve) or numpy's with SuperLU. A process that loads numba and the cached kernels for the
-    compiled loop spends 0.6-0.8 s more CPU, more than that loop saves in a process that
+    compiled loop spends 0.6-0.9 s more CPU, more than that loop saves in a process that
     solves once (``benchmarks/bench_cli.py``: case30, case118, case2869pegase and
     case9241pegase): ``brfed pf`` uses ``compiled=False``. The two loops take the same
     iterations and agree to within 1e-12 p.u. ``compiled`` selects the Newton loop only:

@@ -500,7 +500,7 @@ def test_help_and_the_cli_import_no_numerical_library():
 
 
 def test_a_one_shot_power_flow_imports_no_numba():
-    """``brfed pf`` solves once: loading numba and its cached kernels (~0.6 s of CPU) would cost
+    """``brfed pf`` solves once: loading numba and its cached kernels (0.6-0.9 s of CPU) would cost
     more than the compiled loop saves, so the process never imports it."""
     script = ("import sys, contextlib, io\n"
               "import fedrl.cli\n"
