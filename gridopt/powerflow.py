@@ -239,8 +239,6 @@ class ACPowerFlow:
     compiled mat-vec kernel, which loads numba either way.
     """
 
-    compiled: bool = True           # class default: solvers pickled before the option existed
-
     def __init__(self, network: Network, *, compiled: bool = True) -> None:
         self.net = network
         self.compiled = compiled

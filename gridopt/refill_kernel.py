@@ -41,7 +41,6 @@ def refill(x, x_old, r, bch, tap_re, tap_im, yff, yft, ytf, ytt, values, yf, yt,
             n += 1
     if n == 0 or n > max_changed:
         return n
-    n_rows = 0
     for j in range(nl):
         if x[j] == x_old[j]:
             continue
@@ -70,9 +69,7 @@ def refill(x, x_old, r, bch, tap_re, tap_im, yff, yft, ytf, ytt, values, yf, yt,
         x_old[j] = x[j]
         for k in range(g_ptr[j], g_ptr[j + 1]):
             p = g_pos[k]
-            if mark[p] == 0:
-                mark[p] = 1
-                n_rows += 1
+            mark[p] = 1
     for p in range(mark.size):
         if mark[p] == 0:
             continue

@@ -8,25 +8,24 @@ new values costs one sparse mat-vec, with no pattern work, sorting or duplicate 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import scipy.sparse as sp
 
 _MATVEC_DTYPES = (np.dtype(np.float64), np.dtype(np.complex128))
 
-# (csr kernel, csc kernel) from gridopt.matvec_kernel once loaded, () without numba: imported on
-# the first product, so that importing the grid core (a one-shot power flow) does not import numba
-_KERNELS: tuple | None = None
 
-
+@functools.cache
 def _matvec_kernels() -> tuple:
-    global _KERNELS
-    if _KERNELS is None:
-        try:
-            from gridopt.matvec_kernel import csc_matvec, csr_matvec
-            _KERNELS = (csr_matvec, csc_matvec)
-        except ImportError:          # pragma: no cover - numba is a dependency
-            _KERNELS = ()
-    return _KERNELS
+    """(csr kernel, csc kernel) of :mod:`gridopt.matvec_kernel`, or () without numba: imported
+    on the first product, so that importing the grid core (a one-shot power flow) does not
+    import numba."""
+    try:
+        from gridopt.matvec_kernel import csc_matvec, csr_matvec
+    except ImportError:              # pragma: no cover - numba is a dependency
+        return ()
+    return csr_matvec, csc_matvec
 
 
 def matvec(a: sp.spmatrix, x: np.ndarray) -> np.ndarray:
@@ -43,7 +42,7 @@ def matvec(a: sp.spmatrix, x: np.ndarray) -> np.ndarray:
     if (type(x) is np.ndarray and x.ndim == 1
             and x.dtype == a.dtype and x.dtype in _MATVEC_DTYPES
             and x.shape[0] == a.shape[1] and fmt in ("csr", "csc")):
-        kernels = _KERNELS if _KERNELS is not None else _matvec_kernels()
+        kernels = _matvec_kernels()
         if kernels:
             out = np.zeros(a.shape[0], x.dtype)
             kernels[fmt == "csc"](a.indptr, a.indices, a.data, x, out)
@@ -126,18 +125,13 @@ class PartialRefill:
         self._g_pos = np.concatenate(reach) if reach else np.zeros(0, np.int64)
 
 
-_BRANCH_KERNEL = None
-
-
+@functools.cache
 def branch_refill_kernel():
     """The compiled refill of :class:`gridopt.network.Admittances` (numba), or None without
     numba: :func:`gridopt.refill_kernel.refill`, imported on first use so that importing
     the grid core does not import numba."""
-    global _BRANCH_KERNEL
-    if _BRANCH_KERNEL is None:
-        try:
-            from gridopt.refill_kernel import refill
-        except ImportError:                      # pragma: no cover - numba is a dependency
-            return None
-        _BRANCH_KERNEL = refill
-    return _BRANCH_KERNEL
+    try:
+        from gridopt.refill_kernel import refill
+    except ImportError:                      # pragma: no cover - numba is a dependency
+        return None
+    return refill

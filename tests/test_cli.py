@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import fresh_python
 
 from fedrl.cli import main
 from gridopt import load_case
@@ -467,9 +468,7 @@ def test_warnings_are_one_line_without_source_lines():
               "    return 0\n"
               "grid.cmd_pf = warn\n"
               "sys.exit(main(['pf', 'case30']))\n")
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0
+    proc = fresh_python(script)
     assert proc.stderr == "brfed pf: warning: the layout check failed\n"
 
 
@@ -492,9 +491,7 @@ def test_help_and_the_cli_import_no_numerical_library():
               "print(sorted(m for m in heavy if m in sys.modules))\n"
               "from gridopt import run_ac_pf\n"
               "print('cvxpy' in sys.modules, 'torch' in sys.modules)\n")
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0, proc.stderr
+    proc = fresh_python(script)
     lines = proc.stdout.strip().splitlines()
     assert lines[-2:] == ["[]", "False False"], proc.stdout
 
@@ -508,9 +505,7 @@ def test_a_one_shot_power_flow_imports_no_numba():
               "    code = fedrl.cli.main(['pf', 'case118', '--json', '--enforce-q-limits'])\n"
               "print(code, sorted(m for m in ('numba', 'llvmlite', 'cvxpy', 'torch')\n"
               "                   if m in sys.modules))\n")
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0, proc.stderr
+    proc = fresh_python(script)
     assert proc.stdout.strip().splitlines()[-1] == "0 []", proc.stdout
 
 

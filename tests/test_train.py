@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import fresh_python
 
 from fedrl.cli import main
 from fedrl.privacy import cumulative_epsilon
@@ -334,7 +335,5 @@ def test_a_run_folder_records_versions_without_importing_them():
               "print('opacus' in sys.modules, 'cvxpy' in sys.modules,\n"
               "      len(logging.getLogger().handlers), v['opacus'] is not None,\n"
               "      v['torch'].split('+')[0] == __import__('torch').__version__.split('+')[0])\n")
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=300)
-    assert proc.returncode == 0, proc.stderr
+    proc = fresh_python(script)
     assert proc.stdout.split() == ["False", "False", "0", "True", "True"], proc.stdout
