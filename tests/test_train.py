@@ -140,21 +140,32 @@ def test_resuming_from_a_checkpoint_continues_exactly(calibration30, tmp_path):
     again.close()
 
 
-def test_more_environment_copies_change_the_speed_not_the_result(calibration30):
+def test_more_environment_copies_change_the_speed_not_the_result(calibration30, monkeypatch):
+    """Two copies split the round's episodes and each chooses its own actions in its worker
+    (the trainer's process never acts): the same round, bit for bit, as one copy here."""
+    import fedrl.agent.rollout as rollout
     one = _trainer(calibration30, episodes=2)
     two = _trainer(calibration30, episodes=2, envs=2)
-    assert _strip(one.run_round(0)) == _strip(two.run_round(0))
+    expected = _strip(one.run_round(0))
+
+    def not_here(*args):
+        raise AssertionError("an action was chosen in the trainer's process")
+    monkeypatch.setattr(rollout, "act", not_here)
+    assert _strip(two.run_round(0)) == expected
+    with pytest.raises(ValueError, match="2 argument tuples"):
+        two.vec.run(rollout.collect_episodes, [()])
     one.close()
     two.close()
 
 
-def test_environment_workers_leave_ctrl_c_to_the_trainer_and_close_mid_step(calibration30):
+def test_environment_workers_leave_ctrl_c_to_the_trainer_and_close_mid_rollout(calibration30):
     """Ctrl-C reaches the whole process group; the workers ignore it from birth (their
     SIGINT disposition, read from /proc), so only the trainer answers, with one line and a
-    checkpoint. Closing with a step still in flight drains it and ends every worker."""
+    checkpoint. Closing with a round's rollouts still in flight drains them and ends every
+    worker."""
     from pathlib import Path
 
-    from fedrl.env import make_env
+    from fedrl.agent.rollout import collect_episodes
     tr = _trainer(calibration30, episodes=2, envs=2)
     procs = list(tr.vec._procs)
     for proc in procs:
@@ -163,10 +174,8 @@ def test_environment_workers_leave_ctrl_c_to_the_trainer_and_close_mid_step(cali
                            if line.startswith("SigIgn:")).split()[1], 16)
         assert ignored & (1 << (signal.SIGINT - 1)), "a worker would print a traceback"
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # ours untouched
-    tr.vec.reset([0, 1])
-    env = tr.vec.local or make_env(**tr.env_kwargs, calibration=calibration30)
-    tr.vec.send_step(0, {a: env.action_space(a).sample() for a in env.possible_agents})
-    tr.close()                                           # the step's answer is still queued
+    tr.vec.start(collect_episodes, tr.rollout_args(0))   # a round's rollouts in flight
+    tr.close()                                           # their answers are still to come
     for proc in procs:
         proc.join(timeout=10)
         assert proc.exitcode == 0

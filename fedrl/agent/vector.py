@@ -1,11 +1,14 @@
-"""N copies of the cluster environment, stepped side by side in worker processes.
+"""N copies of the cluster environment, run side by side in worker processes.
 
 SuperSuit cannot vectorise this environment (its agents' action spaces differ in size), so this
 is ours: :class:`VectorCluster` starts ``n`` workers, each building its own environment from
-the same options and the same detector calibration (calibrated once, in the parent):
-``reset(seeds)`` takes and returns one entry per copy, ``send_step(j, action)`` starts copy
-``j``'s step and ``recv_step(j)`` collects it, so that the caller can choose one copy's actions
-while the others step. ``n = 1`` runs the environment in this process, with the same interface.
+the same options and the same detector calibration (calibrated once, in the parent).
+``run(fn, per_copy)`` calls ``fn(env, *per_copy[j])`` in every copy's worker at once and
+returns the results in copy order; ``start`` and ``finish`` are its two halves. The trainer's
+rollouts are such a call (:func:`fedrl.agent.rollout.collect_episodes`): each worker runs its
+share of a round's episodes and chooses its own actions, so the copies never wait for the
+parent between steps. ``call(name, *args)`` runs a method of every copy's environment.
+``n = 1`` runs the environment in this process, with the same interface.
 
 Workers are started with the ``spawn`` method: ``fork`` after torch has started its thread pool
 can deadlock a child for good (libgomp's state is copied mid-use; seen with SuperSuit's
@@ -22,16 +25,8 @@ import multiprocessing as mp
 import signal
 import threading
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import contextmanager
-
-
-def _slim(out, keys):
-    """A step's 5-tuple with every agent's infos cut down to ``keys`` (less to pickle)."""
-    if keys is None:
-        return out
-    obs, rew, term, trunc, infos = out
-    return obs, rew, term, trunc, {a: {k: i[k] for k in keys if k in i} for a, i in infos.items()}
 
 
 @contextmanager
@@ -48,7 +43,7 @@ def _sigint_ignored():
         signal.signal(signal.SIGINT, previous)
 
 
-def _worker(conn, env_kwargs: dict, info_keys) -> None:
+def _worker(conn, env_kwargs: dict) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
     try:
         from threadpoolctl import threadpool_limits
@@ -69,13 +64,12 @@ def _worker(conn, env_kwargs: dict, info_keys) -> None:
         except EOFError:
             break
         try:
-            if cmd == "reset":
-                out = env.reset(seed=data)
-            elif cmd == "step":
-                out = _slim(env.step(data), info_keys)
-            elif cmd == "call":
+            if cmd == "call":
                 name, args = data
                 out = getattr(env, name)(*args)
+            elif cmd == "run":
+                fn, args = data
+                out = fn(env, *args)
             elif cmd == "close":
                 conn.send(("closed", None))
                 break
@@ -98,18 +92,15 @@ class WorkerError(RuntimeError):
 
 class VectorCluster:
     """``n`` cluster environments built from ``env_kwargs`` (``make_env``'s arguments; pass the
-    calibration state so that no worker calibrates on its own). ``info_keys`` keeps only those
-    entries of every agent's infos (the rest of a step's infos is not sent back)."""
+    calibration state so that no worker calibrates on its own)."""
 
-    def __init__(self, env_kwargs: dict, n: int = 1,
-                 info_keys: tuple[str, ...] | None = None) -> None:
+    def __init__(self, env_kwargs: dict, n: int = 1) -> None:
         if n < 1:
             raise ValueError(f"the number of environment copies must be >= 1, got {n}")
         self.n = n
-        self.info_keys = info_keys
         self.env_kwargs = dict(env_kwargs)
         self._local = None
-        self._pending: dict | None = None      # the in-process copy's action, sent not stepped
+        self._pending: tuple | None = None     # the in-process copy's call, started not run
         self._conns = []
         self._procs = []
         if n == 1:
@@ -119,7 +110,7 @@ class VectorCluster:
         ctx = mp.get_context("spawn")
         for _ in range(n):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, self.env_kwargs, info_keys),
+            proc = ctx.Process(target=_worker, args=(child, self.env_kwargs),
                                daemon=True)
             with _sigint_ignored():
                 proc.start()
@@ -146,31 +137,32 @@ class VectorCluster:
             conn.send((cmd, data))
         return [self._receive(conn) for conn in self._conns]
 
-    def reset(self, seeds: Sequence[int]) -> list:
-        """``env.reset(seed=s)`` on every copy: a list of ``(obs, infos)``."""
-        if len(seeds) != self.n:
-            raise ValueError(f"{self.n} seeds needed, got {len(seeds)}")
+    def start(self, fn: Callable, per_copy: Sequence[tuple]) -> None:
+        """Start ``fn(env, *per_copy[j])`` on every copy ``j`` and return at once (``fn`` a
+        module-level function, pickled by name); :meth:`finish` collects the results."""
+        if len(per_copy) != self.n:
+            raise ValueError(f"{self.n} argument tuples needed, got {len(per_copy)}")
         if self._local is not None:
-            return [self._local.reset(seed=int(seeds[0]))]
-        return self._broadcast("reset", [int(s) for s in seeds])
-
-    def send_step(self, j: int, action: dict) -> None:
-        """Start ``env.step(action)`` on copy ``j`` and return at once; :meth:`recv_step`
-        collects it. While copy ``j`` steps in its worker the caller can choose the next copy's
-        actions: the rollout overlaps acting with stepping instead of alternating them."""
-        if self._local is not None:
-            self._pending = action
+            self._pending = (fn, tuple(per_copy[0]))
             return
-        self._conns[j].send(("step", action))
+        for conn, args in zip(self._conns, per_copy):
+            conn.send(("run", (fn, tuple(args))))
 
-    def recv_step(self, j: int) -> tuple:
-        """The 5-tuple of the step :meth:`send_step` started on copy ``j``."""
+    def finish(self) -> list:
+        """The results of the call :meth:`start` started, in copy order."""
         if self._local is not None:
-            return _slim(self._local.step(self._pending), self.info_keys)
-        return self._receive(self._conns[j])
+            fn, args = self._pending
+            self._pending = None
+            return [fn(self._local, *args)]
+        return [self._receive(conn) for conn in self._conns]
+
+    def run(self, fn: Callable, per_copy: Sequence[tuple]) -> list:
+        """``fn(env, *per_copy[j])`` on every copy ``j`` at once; the results in copy order."""
+        self.start(fn, per_copy)
+        return self.finish()
 
     def call(self, name: str, *args) -> list:
-        """A method of every copy's environment (e.g. ``islanding_statistics``)."""
+        """A method of every copy's environment (e.g. ``set_tie_schedule``)."""
         if self._local is not None:
             return [getattr(self._local, name)(*args)]
         return self._broadcast("call", [(name, args)] * self.n)
@@ -179,7 +171,7 @@ class VectorCluster:
         for conn in self._conns:
             try:
                 conn.send(("close", None))
-                # a step still in flight (Ctrl-C between send_step and recv_step) answers first
+                # a call still in flight (Ctrl-C between start and finish) answers first
                 while conn.recv()[0] != "closed":
                     pass
             except (OSError, EOFError, BrokenPipeError):

@@ -4,8 +4,9 @@ One round ``r``:
 
 1. the server's encoder ``Phi^r`` is loaded into every client (mode ``fl``; ``local`` keeps
    each client's own, ``central`` has one encoder for all);
-2. all microgrids act in the cluster environment for ``E_ep`` episodes of ``K`` steps (over
-   ``envs`` copies in lockstep), each client sampling its own Gaussian policy on its own
+2. all microgrids act in the cluster environment for ``E_ep`` episodes of ``K`` steps (shared
+   out over ``envs`` copies, each choosing the actions in its own worker process:
+   :mod:`fedrl.agent.rollout`), each client sampling its own Gaussian policy on its own
    observation, normalised by its private running statistics;
 3. each client computes GAE on its own transitions (bootstrapping at the K-step truncation)
    and runs the PPO update (10 epochs, minibatch 64);
@@ -45,10 +46,10 @@ from fedrl.agent.networks import (
     Encoder,
     encoder_vector,
     load_encoder_vector,
-    sample_action,
 )
 from fedrl.agent.normalizer import RunningMeanStd
 from fedrl.agent.ppo import RolloutBuffer, make_optimizer, ppo_update
+from fedrl.agent.rollout import AgentPolicy, EpisodeSpec, collect_episodes
 from fedrl.agent.vector import VectorCluster
 from fedrl.federation.aggregation import ClientReport
 from fedrl.federation.byzantine import flip_rewards
@@ -158,8 +159,7 @@ class Trainer:
         self.calibration = calibration
         if agents is not None:
             self.env_kwargs["agents"] = tuple(agents)
-        self.vec = VectorCluster({**self.env_kwargs, "calibration": calibration}, cfg.envs,
-                                 info_keys=INFO_KEYS)
+        self.vec = VectorCluster({**self.env_kwargs, "calibration": calibration}, cfg.envs)
         self._spaces()
         self.clients = self._make_clients()
         # the server of the in-process engine; a trainer of some microgrids has none
@@ -243,78 +243,39 @@ class Trainer:
         return clients
 
     # ------------------------------------------------------------------ one round
+    def rollout_args(self, r: int) -> list[tuple]:
+        """Round ``r``'s rollouts as :func:`collect_episodes`' arguments per env copy: every
+        client's policy, and copy ``j``'s episodes ``j, j + n, ...`` with their seeds."""
+        cfg, n_env = self.cfg, self.cfg.envs
+        policies = [AgentPolicy(c.name, c.index, c.model, c.obs_rms, c.action_map)
+                    for c in self.clients]
+        specs = [EpisodeSpec(e, _seed(cfg.seed, STREAM_EPISODE, r, e),
+                             {c.index: _seed(cfg.seed, STREAM_ACTION, r, e, c.index)
+                              for c in self.clients},
+                             {c.index: _seed(cfg.seed, STREAM_MTD, r, e, c.index)
+                              for c in self.clients})
+                 for e in range(cfg.episodes)]
+        return [(policies, specs[j::n_env], self.k_steps, cfg.critic == "central", INFO_KEYS,
+                 cfg.torch_threads) for j in range(n_env)]
+
     def _collect(self, r: int) -> tuple[dict[int, RolloutBuffer], dict[int, list[dict]],
                                         dict[int, np.ndarray]]:
-        """``E_ep`` episodes over the env copies; per client (by its index) its buffer, infos
-        and raw observations."""
-        cfg, n_env = self.cfg, self.cfg.envs
+        """``E_ep`` episodes over the env copies, each choosing its own actions where it lives;
+        per client (by its index) its buffer, infos and raw observations, episodes in order
+        whatever the number of copies."""
+        n_env = self.cfg.envs
+        per_copy = self.vec.run(collect_episodes, self.rollout_args(r))
+        episodes = [per_copy[e % n_env][e // n_env] for e in range(self.cfg.episodes)]
         bufs = {c.index: RolloutBuffer() for c in self.clients}
         infos: dict[int, list[dict]] = {c.index: [] for c in self.clients}
         raw: dict[int, list[np.ndarray]] = {c.index: [] for c in self.clients}
-        central = cfg.critic == "central"
-        for start in range(0, cfg.episodes, n_env):
-            eps = list(range(start, start + n_env))
-            seeds = [_seed(cfg.seed, STREAM_EPISODE, r, e) for e in eps]
-            obs = [o for o, _ in self.vec.reset(seeds)]
-            gens = [{c.index: torch.Generator().manual_seed(
-                _seed(cfg.seed, STREAM_ACTION, r, e, c.index)) for c in self.clients} for e in eps]
-            coins = [{c.index: np.random.default_rng(_seed(cfg.seed, STREAM_MTD, r, e, c.index))
-                      for c in self.clients} for e in eps]
-            per_env = [{c.index: RolloutBuffer() for c in self.clients} for _ in eps]
-            env_infos = [{c.index: [] for c in self.clients} for _ in eps]
-            env_raw = [{c.index: [] for c in self.clients} for _ in eps]
-            # pipelined over the copies: copy j's next actions are chosen as soon as its step
-            # returns, while the other copies are still stepping in their workers. Each copy's
-            # actions depend only on its own observations and generators, so the result is
-            # bit for bit that of stepping the copies in lockstep.
-            pending: list[list] = [[] for _ in eps]
-            for t in range(self.k_steps):
-                for j in range(len(eps)):
-                    if t > 0:
-                        obs[j] = self._record(self.vec.recv_step(j), pending[j], per_env[j],
-                                              env_infos[j], eps[j])
-                    actions, pending[j] = {}, []
-                    for c in self.clients:
-                        x = c.obs_rms.normalize(obs[j][c.name])
-                        cobs = np.stack([c.obs_rms.normalize(obs[j][b])
-                                         for b in self.agents]) if central else None
-                        a, logp, v = self._act(c, x, cobs, gens[j][c.index])
-                        actions[c.name] = c.action_map.to_env(a, coins[j][c.index])
-                        env_raw[j][c.index].append(np.asarray(obs[j][c.name]))
-                        pending[j].append((c, x, a, logp, v, cobs))
-                    self.vec.send_step(j, actions)
-            for j in range(len(eps)):
-                obs[j] = self._record(self.vec.recv_step(j), pending[j], per_env[j],
-                                      env_infos[j], eps[j])
-            for c in self.clients:                      # bootstrap at the K-step truncation
-                for j, o in enumerate(obs):
-                    x = torch.as_tensor(c.obs_rms.normalize(o[c.name]))[None]
-                    with torch.no_grad():
-                        if central:
-                            cobs = np.stack([c.obs_rms.normalize(o[b]) for b in self.agents])
-                            last = c.model.value(x, torch.as_tensor(cobs)[None])
-                        else:
-                            last = c.model.value(x)
-                    per_env[j][c.index].end_episode(float(last[0]))
-            for j in range(len(eps)):                   # episodes in order, whatever n_env
-                for c in self.clients:
-                    for k, vals in per_env[j][c.index].data.items():
-                        bufs[c.index].data[k].extend(vals)
-                    infos[c.index].extend(env_infos[j][c.index])
-                    raw[c.index].extend(env_raw[j][c.index])
+        for ep in episodes:
+            for c in self.clients:
+                for k, vals in ep.buffers[c.index].data.items():
+                    bufs[c.index].data[k].extend(vals)
+                infos[c.index].extend(ep.infos[c.index])
+                raw[c.index].extend(ep.raw[c.index])
         return bufs, infos, {i: np.stack(x) for i, x in raw.items()}
-
-    @staticmethod
-    def _record(step_out: tuple, pending: list, buffers: dict, infos: dict,
-                episode: int) -> dict:
-        """Store one copy's step (the actions in ``pending``, the rewards and infos in
-        ``step_out``) in its buffers; return its next observations."""
-        obs, rew, term, _, info = step_out
-        for c, x, a, logp, v, cobs in pending:
-            buffers[c.index].add(obs=x, action=a, logprob=logp, reward=rew[c.name], value=v,
-                                 terminated=term[c.name], critic_obs=cobs)
-            infos[c.index].append(info[c.name] | {"episode": episode})
-        return obs
 
     def _discounted(self, rewards: np.ndarray, ends: list[bool]) -> np.ndarray:
         """The running discounted return ``G_t = gamma G_{t-1} + r_t`` of every step, restarted
@@ -326,23 +287,6 @@ class Trainer:
             out[t] = g
             start = bool(ends[t])
         return out
-
-    @staticmethod
-    def _act(c: Client, x: np.ndarray, cobs: np.ndarray | None,
-             gen: torch.Generator) -> tuple[np.ndarray, float, float]:
-        """Sample client ``c``'s action for one copy's normalised observation ``x`` (and, with
-        the central critic, every MG's, ``cobs``): one forward pass per copy, since a batched
-        pass would round differently and the number of copies must not change a bit of the
-        result. Returns the action, its log-probability and the value."""
-        with torch.no_grad():
-            xt = torch.as_tensor(x)[None]
-            h = c.model.encoder(xt)
-            dist = c.model.actor(h)
-            a = sample_action(dist, torch.randn(c.act_dim, generator=gen))
-            logp = float(dist.log_prob(a).sum(-1)[0])
-            v = c.model.critic(h) if cobs is None else \
-                c.model.value(xt, torch.as_tensor(cobs)[None])
-        return a[0].numpy(), logp, float(v[0])
 
     def _client_metrics(self, infos: list[dict]) -> dict:
         m = detection_metrics([x["attack"]["active"] for x in infos],
