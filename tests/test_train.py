@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 from conftest import fresh_python
 
 from fedrl.cli import main
@@ -141,17 +142,28 @@ def test_resuming_from_a_checkpoint_continues_exactly(calibration30, tmp_path):
 
 
 def test_more_environment_copies_change_the_speed_not_the_result(calibration30, monkeypatch):
-    """Two copies split the round's episodes and each chooses its own actions in its worker
-    (the trainer's process never acts): the same round, bit for bit, as one copy here."""
+    """Two copies split the round's episodes, each choosing its own actions in its worker,
+    and then share out the clients' PPO updates (the trainer's process neither acts nor
+    updates): the same rounds, bit for bit, as one copy here (round 1 acts with the models
+    the workers updated in round 0)."""
     import fedrl.agent.rollout as rollout
+    import fedrl.train.loop as loop
     one = _trainer(calibration30, episodes=2)
     two = _trainer(calibration30, episodes=2, envs=2)
-    expected = _strip(one.run_round(0))
+    expected = [_strip(one.run_round(r)) for r in range(2)]
 
     def not_here(*args):
-        raise AssertionError("an action was chosen in the trainer's process")
+        raise AssertionError("the trainer's process did a worker's job")
     monkeypatch.setattr(rollout, "act", not_here)
-    assert _strip(two.run_round(0)) == expected
+    monkeypatch.setattr(loop, "ppo_update", not_here)
+    assert [_strip(two.run_round(r)) for r in range(2)] == expected
+    for a, b in zip(one.clients, two.clients):
+        assert all(torch.equal(x, y) for x, y in zip(a.model.state_dict().values(),
+                                                     b.model.state_dict().values()))
+        sa, sb = a.optimizer.state_dict(), b.optimizer.state_dict()
+        assert sa["param_groups"] == sb["param_groups"] and sa["state"].keys() == sb["state"].keys()
+        assert all(torch.equal(torch.as_tensor(v), torch.as_tensor(sb["state"][k][name]))
+                   for k in sa["state"] for name, v in sa["state"][k].items())
     with pytest.raises(ValueError, match="2 argument tuples"):
         two.vec.run(rollout.collect_episodes, [()])
     one.close()

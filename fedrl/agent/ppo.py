@@ -23,6 +23,7 @@ when one encoder is trained on all of them (the ``central`` mode), the losses su
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -234,6 +235,23 @@ def ppo_update(models: list[ActorCritic], optimizer: torch.optim.Optimizer,
                 float(1 - np.var(y - pred) / var) if var > 0 else float("nan")
     return out
 
+
+
+def update_elsewhere(env, jobs: Sequence[tuple]) -> list[tuple[dict, dict, dict]]:
+    """:func:`ppo_update` for each job ``(model, optimizer, batch, cfg, seed, threads)`` in the
+    process this runs in (a :meth:`fedrl.agent.vector.VectorCluster.run` function: ``env``, the
+    worker's environment, is not used), so that the workers idle between rollouts share the
+    clients' updates. Returns each job's updated model and optimiser state dicts (to load
+    into the originals) and its statistics; every update is that of the same call in the
+    caller's process, bit for bit (same operations, same thread count, the minibatch order
+    from ``seed``)."""
+    out = []
+    for model, optimizer, batch, cfg, seed, threads in jobs:
+        torch.set_num_threads(threads)
+        g = torch.Generator().manual_seed(seed)
+        stats = ppo_update([model], optimizer, [batch], cfg, g)
+        out.append((model.state_dict(), optimizer.state_dict(), stats))
+    return out
 
 # ---------------------------------------------------------------------------- gymnasium
 def train_gym(env_id: str = "Pendulum-v1", total_steps: int = 100_000, seed: int = 0, *,

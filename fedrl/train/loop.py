@@ -9,7 +9,8 @@ One round ``r``:
    :mod:`fedrl.agent.rollout`), each client sampling its own Gaussian policy on its own
    observation, normalised by its private running statistics;
 3. each client computes GAE on its own transitions (bootstrapping at the K-step truncation)
-   and runs the PPO update (10 epochs, minibatch 64);
+   and runs the PPO update (10 epochs, minibatch 64; with several env copies the idle
+   workers share the clients' updates out, the same numbers as one at a time here);
 4. each client reports its encoder update ``Delta Phi_i`` (flattened; clipped and noised per
    ``eq:dp_clip`` when DP is on), its windowed mean reward ``R_i``, its round's detection
    quality ``eta_q,i = F1 (1 - FPR)`` and its sample count ``n_i``; Byzantine clients corrupt
@@ -48,7 +49,7 @@ from fedrl.agent.networks import (
     load_encoder_vector,
 )
 from fedrl.agent.normalizer import RunningMeanStd
-from fedrl.agent.ppo import RolloutBuffer, make_optimizer, ppo_update
+from fedrl.agent.ppo import RolloutBuffer, make_optimizer, ppo_update, update_elsewhere
 from fedrl.agent.rollout import AgentPolicy, EpisodeSpec, collect_episodes
 from fedrl.agent.vector import VectorCluster
 from fedrl.federation.aggregation import ClientReport
@@ -277,6 +278,26 @@ class Trainer:
                 raw[c.index].extend(ep.raw[c.index])
         return bufs, infos, {i: np.stack(x) for i, x in raw.items()}
 
+    def _update_clients(self, r: int, todo: list[tuple[Client, dict]]) -> dict[str, dict]:
+        """Each client's own PPO update on its batch. With several env copies the workers,
+        idle between rollouts, share them out (client ``k`` of ``todo`` to copy ``k mod n``) and
+        the updated states are loaded back: the same numbers as here, one update at a time."""
+        cfg, n = self.cfg, self.cfg.envs
+        seeds = [_seed(cfg.seed, STREAM_MINIBATCH, r, c.index) for c, _ in todo]
+        if n == 1 or len(todo) < 2:
+            return {c.name: ppo_update([c.model], c.optimizer, [b], cfg.ppo,
+                                       torch.Generator().manual_seed(s))
+                    for (c, b), s in zip(todo, seeds)}
+        jobs = [(c.model, c.optimizer, b, cfg.ppo, s, cfg.torch_threads)
+                for (c, b), s in zip(todo, seeds)]
+        done = self.vec.run(update_elsewhere, [(jobs[j::n],) for j in range(n)])
+        stats = {}
+        for k, (c, _) in enumerate(todo):
+            model_state, optimizer_state, stats[c.name] = done[k % n][k // n]
+            c.model.load_state_dict(model_state)
+            c.optimizer.load_state_dict(optimizer_state)
+        return stats
+
     def _discounted(self, rewards: np.ndarray, ends: list[bool]) -> np.ndarray:
         """The running discounted return ``G_t = gamma G_{t-1} + r_t`` of every step, restarted
         at each episode (what reward scaling normalises by)."""
@@ -381,11 +402,9 @@ class Trainer:
                             cfg.ppo, g)
             ppo_stats = {c.name: st for c in self.clients}
         else:
-            for c, b in zip(self.clients, batches):
-                if self.trainable is not None and c.index not in self.trainable:
-                    continue                        # a frozen client acts but does not learn
-                g = torch.Generator().manual_seed(_seed(cfg.seed, STREAM_MINIBATCH, r, c.index))
-                ppo_stats[c.name] = ppo_update([c.model], c.optimizer, [b], cfg.ppo, g)
+            todo = [(c, b) for c, b in zip(self.clients, batches)    # a frozen client acts
+                    if self.trainable is None or c.index in self.trainable]  # but never learns
+            ppo_stats = self._update_clients(r, todo)
         for c in self.clients:                      # statistics for the next round's inputs
             c.obs_rms.update(raw[c.index])
         t_learn = time.perf_counter() - t0 - t_env
