@@ -313,6 +313,14 @@ def test_train_and_evaluate_end_to_end(capsys, tmp_path):
         assert d["policies"][p]["confusion"] == {k: sum(m["confusion"][k] for m in per)
                                                  for k in ("tp", "fp", "fn", "tn")}
     assert set(d["policies"]["trained"]["per_mg"]) == {"mg_1", "mg_2", "mg_3", "mg_4"}
+    # the policies shared out over worker processes (3 for 6 policies: 2 rounds of 3) give
+    # the numbers of one process running them in turn, and so does the command line
+    from fedrl.cli.common import json_safe
+    from fedrl.train.evaluate import evaluate
+    final = RunFolder(out).load_final()
+    here = json.dumps(json_safe(evaluate(final, episodes=1, workers=1)), sort_keys=True)
+    assert json.dumps(json_safe(evaluate(final, episodes=1, workers=3)), sort_keys=True) == here
+    assert json.dumps(json_safe(d), sort_keys=True) == here
 
 
 def test_a_killed_run_resumes_and_matches_an_uninterrupted_one(tmp_path):

@@ -254,8 +254,9 @@ def _evaluate(run, episodes: int, seed: int | None, quiet: bool) -> dict:
         raise InputError(str(exc)) from None
     with tqdm(total=2 + len(BASELINES), desc="evaluating", unit="policy", file=sys.stderr,
               disable=quiet, leave=False) as bar:
+        # one worker process per core, a policy each at a time (the same numbers as one)
         return evaluate(final, episodes=episodes, seed=EVAL_SEED if seed is None else seed,
-                        progress=lambda name: bar.update(1))
+                        progress=lambda name: bar.update(1), workers=os.cpu_count() or 1)
 
 
 def _print_evaluation(result: dict) -> None:

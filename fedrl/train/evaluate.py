@@ -15,11 +15,14 @@ exact detection probability of a stealthy step under the chosen MTD, averaged),
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
 from fedrl.agent.networks import ActionMap, ActorCritic, deterministic_action, sample_action
 from fedrl.agent.normalizer import RunningMeanStd
+from fedrl.agent.vector import VectorCluster
 from fedrl.env.policies import make_policy, run_episodes, summarize
 from fedrl.train.config import TrainConfig
 
@@ -112,39 +115,71 @@ def _policy_summary(log: list[dict], env, episodes: int) -> dict:
     return out
 
 
-def evaluate(final_state: dict, *, episodes: int = 10, seed: int = EVAL_SEED,
-             baselines: tuple[str, ...] = BASELINES, progress=None,
-             trained: tuple[str, ...] = ("trained", "trained_sampled"),
-             env_overrides: dict | None = None, recalibrate: bool = False) -> dict:
-    """Every policy over the same ``episodes`` held-out episodes (see the module docstring).
-
-    ``trained`` picks the learned variants to run; ``env_overrides`` changes the environment
-    the run was trained in (a sensitivity study); ``recalibrate`` fits the detector again in that
-    environment instead of using the run's calibration (as an operator would for new meters)."""
-    from fedrl.env import make_env
-
-    cfg = TrainConfig.from_dict(final_state["config"])
-    env = make_env(cfg.preset, seed=cfg.seed,
-                   calibration=None if recalibrate else final_state["calibration"],
-                   **{**cfg.env, **(env_overrides or {})})
-    policies = {}
-    if "trained" in trained:
-        policies["trained"] = TrainedPolicy.from_final(final_state, seed=seed)
-    if "trained_sampled" in trained:
-        policies["trained_sampled"] = TrainedPolicy.from_final(final_state, deterministic=False,
-                                                               seed=seed)
-    for b in baselines:
-        policies[b] = make_policy(b, seed)
-    out = {"episodes": episodes, "seed": seed, "preset": cfg.preset, "mode": cfg.mode,
-           "env_overrides": dict(env_overrides or {}), "policies": {}}
-    for name, pol in policies.items():
+def _evaluate_policies(env, final_state: dict, names: Sequence[str], episodes: int,
+                       seed: int) -> dict[str, dict]:
+    """The policies ``names`` (``trained``, ``trained_sampled`` or a baseline), one after the
+    other, over the same held-out episodes of ``env``: each policy's entry of
+    :func:`evaluate`. A :meth:`fedrl.agent.vector.VectorCluster.run` function: a policy's
+    figures do not depend on what ran in ``env`` before it (every episode starts from
+    ``env.reset(seed)``, the islanding statistics are reset), so any split of the policies
+    over processes gives the same numbers."""
+    out = {}
+    for name in names:
+        if name in ("trained", "trained_sampled"):
+            pol = TrainedPolicy.from_final(final_state, deterministic=name == "trained",
+                                           seed=seed)
+        else:
+            pol = make_policy(name, seed)
         env.reset_islanding_statistics()
         log = run_episodes(env, pol, episodes, seed=seed)
         summ = _policy_summary(log, env, episodes)
         entry = dict(summ["mean"])
         entry["per_mg"] = {a: summ[a] for a in env.possible_agents}
         entry["islanding"] = env.islanding_statistics()
-        out["policies"][name] = entry
-        if progress is not None:
-            progress(name)
+        out[name] = entry
+    return out
+
+
+def evaluate(final_state: dict, *, episodes: int = 10, seed: int = EVAL_SEED,
+             baselines: tuple[str, ...] = BASELINES, progress=None,
+             trained: tuple[str, ...] = ("trained", "trained_sampled"),
+             env_overrides: dict | None = None, recalibrate: bool = False,
+             workers: int = 1) -> dict:
+    """Every policy over the same ``episodes`` held-out episodes (see the module docstring).
+
+    ``trained`` picks the learned variants to run; ``env_overrides`` changes the environment
+    the run was trained in (a sensitivity study); ``recalibrate`` fits the detector again in that
+    environment instead of using the run's calibration (as an operator would for new meters).
+    ``workers`` > 1 evaluates that many policies at a time in worker processes (the same
+    numbers; ``brfed train`` and ``brfed evaluate`` use one per core)."""
+    from fedrl.env import make_env
+
+    cfg = TrainConfig.from_dict(final_state["config"])
+    env_kwargs = {"preset": cfg.preset, "seed": cfg.seed,
+                  "calibration": None if recalibrate else final_state["calibration"],
+                  **cfg.env, **(env_overrides or {})}
+    names = [t for t in ("trained", "trained_sampled") if t in trained] + list(baselines)
+    out = {"episodes": episodes, "seed": seed, "preset": cfg.preset, "mode": cfg.mode,
+           "env_overrides": dict(env_overrides or {}), "policies": {}}
+    workers = max(1, min(int(workers), len(names)))
+    if workers == 1:
+        env = make_env(**env_kwargs)
+        for name in names:
+            out["policies"].update(_evaluate_policies(env, final_state, [name], episodes, seed))
+            if progress is not None:
+                progress(name)
+        return out
+    if recalibrate:                      # calibrated once here, not once in every worker
+        probe = make_env(**env_kwargs)
+        probe.reset(seed=cfg.seed)
+        env_kwargs["calibration"] = probe.calibration_state()
+    with VectorCluster(env_kwargs, workers) as vec:
+        for k in range(0, len(names), workers):     # a policy per worker at a time
+            batch = [names[k + j:k + j + 1] for j in range(workers)]
+            for part in vec.run(_evaluate_policies,
+                                [(final_state, b, episodes, seed) for b in batch]):
+                out["policies"].update(part)
+                if progress is not None:
+                    for name in part:
+                        progress(name)
     return out
