@@ -197,7 +197,7 @@ def add_parsers(sub) -> None:
                     "brackets), PNG figures and result.json. Interrupted studies resume from "
                     "the last finished round of each run.",
         epilog="Example: brfed study fl-vs-local --presets ieee30 --seeds 3. Each run takes "
-               "about 5 minutes on ieee30 and 9 on ieee118 on 2 idle cores; --dry-run shows how "
+               "about 4 minutes on ieee30 and 6 on ieee118 on 2 idle cores; --dry-run shows how "
                "many a study needs; --jobs N trains N of them side by side.")
     st_sub = st.add_subparsers(dest="study", metavar="STUDY", required=True)
     for name, text in HELP.items():

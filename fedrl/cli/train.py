@@ -51,7 +51,8 @@ def _config(args: argparse.Namespace):
 
 def auto_envs(episodes: int) -> int:
     """Worker processes when none are asked for: 2 on a machine of 2 cores or more when they
-    split the round's episodes evenly (measured 1.25x the steps per second of 1), else 1."""
+    split the round's episodes evenly (measured: a round's rollouts in 1.8 s over two, 3.0-3.2 s
+    in one process), else 1."""
     return 2 if (os.cpu_count() or 1) >= 2 and episodes % 2 == 0 else 1
 
 
