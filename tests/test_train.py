@@ -148,8 +148,8 @@ def test_more_environment_copies_change_the_speed_not_the_result(calibration30, 
     the workers updated in round 0)."""
     import fedrl.agent.rollout as rollout
     import fedrl.train.loop as loop
-    one = _trainer(calibration30, episodes=2)
-    two = _trainer(calibration30, episodes=2, envs=2)
+    one = _trainer(calibration30, episodes=4)           # copy j runs episodes j, j + 2
+    two = _trainer(calibration30, episodes=4, envs=2)
     expected = [_strip(one.run_round(r)) for r in range(2)]
 
     def not_here(*args):

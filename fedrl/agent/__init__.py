@@ -3,7 +3,7 @@
 (:mod:`fedrl.agent.normalizer`), PPO's rollout buffer, GAE and clipped update
 (:mod:`fedrl.agent.ppo`), whole episodes under every microgrid's policy
 (:mod:`fedrl.agent.rollout`), and N copies of the cluster environment in worker processes that
-run them (:mod:`fedrl.agent.vector`).
+run them and the clients' PPO updates (:mod:`fedrl.agent.vector`).
 
 Nothing here knows about federation or run folders: :mod:`fedrl.train` composes these pieces
 into Algorithm 1.

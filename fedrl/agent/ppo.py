@@ -236,7 +236,6 @@ def ppo_update(models: list[ActorCritic], optimizer: torch.optim.Optimizer,
     return out
 
 
-
 def update_elsewhere(env, jobs: Sequence[tuple]) -> list[tuple[dict, dict, dict]]:
     """:func:`ppo_update` for each job ``(model, optimizer, batch, cfg, seed, threads)`` in the
     process this runs in (a :meth:`fedrl.agent.vector.VectorCluster.run` function: ``env``, the

@@ -7,8 +7,11 @@ the same options and the same detector calibration (calibrated once, in the pare
 returns the results in copy order; ``start`` and ``finish`` are its two halves. The trainer's
 rollouts are such a call (:func:`fedrl.agent.rollout.collect_episodes`): each worker runs its
 share of a round's episodes and chooses its own actions, so the copies never wait for the
-parent between steps. ``call(name, *args)`` runs a method of every copy's environment.
-``n = 1`` runs the environment in this process, with the same interface.
+parent between steps; so are the clients' PPO updates
+(:func:`fedrl.agent.ppo.update_elsewhere`) and an evaluation's policies. Messages are plain
+pickles (:func:`_send`): nothing is shared between the processes. ``call(name, *args)`` runs a
+method of every copy's environment. ``n = 1`` runs the environment in this process, with the
+same interface.
 
 Workers are started with the ``spawn`` method: ``fork`` after torch has started its thread pool
 can deadlock a child for good (libgomp's state is copied mid-use; seen with SuperSuit's
@@ -22,11 +25,26 @@ it, writes its checkpoint and closes them, with no traceback from each worker.
 from __future__ import annotations
 
 import multiprocessing as mp
+import pickle
 import signal
 import threading
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
+
+
+def _send(conn, obj) -> None:
+    """``obj`` through the pipe as a plain pickle. Not ``conn.send``: once torch is imported,
+    multiprocessing's pickler moves every tensor it sends into shared memory, in place, and the
+    receiver maps the same storage, so a worker's update would write into the trainer's model
+    and a policy sent for a rollout would stay shared. A plain pickle copies the bytes: what a
+    worker receives is its own, and what comes back is loaded explicitly."""
+    conn.send_bytes(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _recv(conn):
+    return pickle.loads(conn.recv_bytes())
 
 
 @contextmanager
@@ -54,13 +72,13 @@ def _worker(conn, env_kwargs: dict) -> None:
     try:
         env = make_env(**env_kwargs)
     except Exception:                        # report the failure instead of hanging
-        conn.send(("error", traceback.format_exc()))
+        _send(conn, ("error", traceback.format_exc()))
         conn.close()
         return
-    conn.send(("ready", None))
+    _send(conn, ("ready", None))
     while True:
         try:
-            cmd, data = conn.recv()
+            cmd, data = _recv(conn)
         except EOFError:
             break
         try:
@@ -71,19 +89,22 @@ def _worker(conn, env_kwargs: dict) -> None:
                 fn, args = data
                 out = fn(env, *args)
             elif cmd == "close":
-                conn.send(("closed", None))
+                _send(conn, ("closed", None))
                 break
             else:
                 raise ValueError(f"unknown command {cmd!r}")
-            conn.send(("ok", out))
+            _send(conn, ("ok", out))
         except (BrokenPipeError, EOFError):     # the parent is gone: nothing to report to
             break
         except Exception:
             try:
-                conn.send(("error", traceback.format_exc()))
+                _send(conn, ("error", traceback.format_exc()))
             except (BrokenPipeError, EOFError):
                 break
     conn.close()
+
+
+CLOSE_GRACE_S = 10.0      # how long close() waits for a call in flight before terminating
 
 
 class WorkerError(RuntimeError):
@@ -126,7 +147,7 @@ class VectorCluster:
         return self._local
 
     def _receive(self, conn):
-        status, payload = conn.recv()
+        status, payload = _recv(conn)
         if status == "error":
             self.close()
             raise WorkerError(f"an environment worker failed:\n{payload}")
@@ -134,7 +155,7 @@ class VectorCluster:
 
     def _broadcast(self, cmd: str, per_copy: Sequence) -> list:
         for conn, data in zip(self._conns, per_copy):
-            conn.send((cmd, data))
+            _send(conn, (cmd, data))
         return [self._receive(conn) for conn in self._conns]
 
     def start(self, fn: Callable, per_copy: Sequence[tuple]) -> None:
@@ -146,7 +167,7 @@ class VectorCluster:
             self._pending = (fn, tuple(per_copy[0]))
             return
         for conn, args in zip(self._conns, per_copy):
-            conn.send(("run", (fn, tuple(args))))
+            _send(conn, ("run", (fn, tuple(args))))
 
     def finish(self) -> list:
         """The results of the call :meth:`start` started, in copy order."""
@@ -167,20 +188,30 @@ class VectorCluster:
             return [getattr(self._local, name)(*args)]
         return self._broadcast("call", [(name, args)] * self.n)
 
-    def close(self) -> None:
+    def close(self, grace: float = CLOSE_GRACE_S) -> None:
+        """End every worker. A call still in flight (Ctrl-C between :meth:`start` and
+        :meth:`finish`) may finish within ``grace`` seconds and its answer is drained; a
+        worker still busy after that, or whose pipe was left mid-message, is terminated (a
+        worker holds nothing that a run needs: the trainer has every state)."""
+        deadline = time.monotonic() + grace
+        answered = []
         for conn in self._conns:
+            closed = False
             try:
-                conn.send(("close", None))
-                # a call still in flight (Ctrl-C between start and finish) answers first
-                while conn.recv()[0] != "closed":
-                    pass
-            except (OSError, EOFError, BrokenPipeError):
+                _send(conn, ("close", None))
+                wait = max(0.0, deadline - time.monotonic())
+                while not closed and conn.poll(wait):
+                    closed = _recv(conn)[0] == "closed"
+                    wait = max(1.0, deadline - time.monotonic())   # "closed" comes right after
+            except Exception:               # a broken or half-read pipe: terminate below
                 pass
+            answered.append(closed)
             conn.close()
-        for proc in self._procs:
-            proc.join(timeout=5)
+        for proc, closed in zip(self._procs, answered):
+            proc.join(timeout=5.0 if closed else 0.1)     # one that said "closed" is exiting
             if proc.is_alive():
                 proc.terminate()
+                proc.join(timeout=5.0)
         self._conns, self._procs = [], []
 
     def __enter__(self) -> VectorCluster:

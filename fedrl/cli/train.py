@@ -229,7 +229,7 @@ def _finish(args: argparse.Namespace, cfg, run) -> int:
     n_eval = 10 if args.eval_episodes is None else args.eval_episodes
     result = None
     if n_eval:
-        result = _evaluate(run, n_eval, None, quiet=args.quiet)
+        result = _evaluate(run, n_eval, None, quiet=args.quiet, workers=cfg.envs)
         (run.root / "evaluation.json").write_text(json.dumps(json_safe(result), indent=2))
     if args.json:
         emit({"run": str(run.root), "rounds": len(rows), "metrics": rows[-1] if rows else None,
@@ -243,7 +243,10 @@ def _finish(args: argparse.Namespace, cfg, run) -> int:
     return EXIT_OK
 
 
-def _evaluate(run, episodes: int, seed: int | None, quiet: bool) -> dict:
+def _evaluate(run, episodes: int, seed: int | None, quiet: bool,
+              workers: int | None = None) -> dict:
+    """The run's evaluation against the baselines; ``workers`` processes evaluate a policy each
+    at a time (the same numbers as one; default one per core this process may use)."""
     from tqdm import tqdm
 
     from fedrl.train.evaluate import BASELINES, EVAL_SEED, evaluate
@@ -255,9 +258,9 @@ def _evaluate(run, episodes: int, seed: int | None, quiet: bool) -> dict:
         raise InputError(str(exc)) from None
     with tqdm(total=2 + len(BASELINES), desc="evaluating", unit="policy", file=sys.stderr,
               disable=quiet, leave=False) as bar:
-        # one worker process per core, a policy each at a time (the same numbers as one)
         return evaluate(final, episodes=episodes, seed=EVAL_SEED if seed is None else seed,
-                        progress=lambda name: bar.update(1), workers=os.cpu_count() or 1)
+                        progress=lambda name: bar.update(1),
+                        workers=len(os.sched_getaffinity(0)) if workers is None else workers)
 
 
 def _print_evaluation(result: dict) -> None:
@@ -357,7 +360,9 @@ def add_parsers(sub) -> None:
                          "SuperNode per MG on Flower's simulation engine (needs the flower "
                          "extra, Python >= 3.11; --mode fl, --ties scheduled)")
     tr.add_argument("--envs", type=int, default=None,
-                    help="environment copies stepped in parallel worker processes (default: 2 "
+                    help="worker processes, each with a copy of the environment: they run a "
+                         "round's episodes (choosing the actions themselves), then share out the "
+                         "clients' PPO updates, and evaluate the policies at the end (default: 2 "
                          "when the machine has 2 cores or more and --episodes is even, else 1); "
                          "--episodes must be a multiple. The numbers do not depend on it")
     tr.add_argument("--config", metavar="FILE",
