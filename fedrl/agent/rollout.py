@@ -84,8 +84,9 @@ def act(p: AgentPolicy, x: np.ndarray, cobs: np.ndarray | None,
 
 
 def collect_episodes(env, policies: Sequence[AgentPolicy], specs: Sequence[EpisodeSpec],
-                 k_steps: int, central: bool = False, info_keys: tuple[str, ...] | None = None,
-                 torch_threads: int = 1) -> list[Episode]:
+                     k_steps: int, central: bool = False,
+                     info_keys: tuple[str, ...] | None = None,
+                     torch_threads: int = 1) -> list[Episode]:
     """The episodes ``specs`` on ``env``, in order, each ``k_steps`` long, every microgrid of
     ``policies`` sampling its own policy on its own normalised observation (with
     ``central``, the critic reads every MG's). ``info_keys`` keeps only those entries of each
