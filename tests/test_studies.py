@@ -332,3 +332,135 @@ def test_mean_std_keeps_each_seed_s_value_and_seed_samples_mirrors_the_result():
     tree = {"ieee30": {"fl": {"recall": mean_std([0.5, 0.7]), "label": "x"}, "n": 3.0}}
     assert seed_samples(tree) == {"ieee30": {"fl": {"recall": [0.5, 0.7]}}}
     assert seed_samples({"n": 3.0}) is None
+
+
+# --------------------------------------------------------------------------- the whole set
+def test_the_whole_set_plans_every_study_on_each_preset_and_each_run_once():
+    from fedrl.studies.full import FULL_SET, full_set, probed_of, runs_of
+    from fedrl.studies.paper import probed_keys
+
+    s = Settings(presets=("ieee30", "ieee118"), seeds=3, rounds=100, episodes=10,
+                 transfer_rounds=5)
+    parts = full_set(s)
+    assert [(p.preset, p.study) for p in parts] == \
+        [(p, st) for p in ("ieee30", "ieee118") for st in FULL_SET]
+    byz = [p for p in parts if p.study == "byzantine"]
+    assert all(p.settings.rounds == 20 and p.settings.episodes == 6 for p in byz)
+    assert all(p.settings.rounds == 100 and p.settings.presets == (p.preset,)
+               for p in parts if p.study != "byzantine")
+    runs = runs_of(parts)
+    keys = [c.key() for c in runs]
+    assert len(set(keys)) == len(keys)
+    for p in parts:                        # every part's run is in the union
+        assert {c.key() for c in plan(p.study, p.settings)} <= set(keys)
+    # each preset: 33 runs of 100 rounds (the FL and Non-FL runs, 4 more rules, 3 DP levels,
+    # 2 trim ratios, over 3 seeds) and the Byzantine study's 39 runs of 20 rounds
+    assert len(runs) == 2 * (33 + 39)
+    assert sum(c.rounds for c in runs) == 2 * (33 * 100 + 39 * 20)
+    assert runs[0].key() == s.config("ieee30", 0).key()      # the FL run first
+    assert probed_of(parts) == probed_keys("byzantine", byz[0].settings) | \
+        probed_keys("byzantine", byz[1].settings)
+    with pytest.raises(ValueError, match="byzantine_rounds"):
+        full_set(s, byzantine_rounds=0)
+
+
+def test_study_all_dry_run_makes_nothing_and_counts_the_runs(tmp_path, capsys):
+    from fedrl.cli import main
+
+    root = tmp_path / "store"
+    assert main(["study", "all", "--presets", "ieee30", "--seeds", "1", "--root", str(root),
+                 "--dry-run", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert not root.exists()
+    assert out["runs"] == out["to_train"] == 11 + 13         # 11 full runs, 13 Byzantine
+    assert out["rounds_to_train"] == 11 * 100 + 13 * 20
+    assert out["transfer_rounds_to_train"] == {"ieee30": 16 * 5}   # 4 MGs: 16 pairs
+    assert out["estimated_training_s"] == pytest.approx(
+        (11 * 100 + 13 * 20 + 16 * 5) * out["seconds_per_round"]["ieee30"])
+    assert [p["study"] for p in out["parts"]][:2] == ["fl-vs-local", "islanding"]
+    assert main(["study", "all", "--presets", "ieee30", "--seeds", "1", "--root", str(root),
+                 "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "24 training runs (24 to train" in text and "estimated training time" in text
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkeypatch, capsys,
+                                                                 jobs):
+    """The orchestration (the studies themselves are tested above): with --jobs 2 the
+    preset's runs (the Byzantine attack runs with the probe) and transfers are made first,
+    then every study runs on the preset's settings and writes ROOT/PRESET/STUDY; all.json
+    logs each part as it ends; Ctrl-C and a failed run end with their exit codes and the
+    log of the parts that finished."""
+    import fedrl.studies.paper as paper
+    import fedrl.studies.parallel as parallel
+    from fedrl.cli import main
+    from fedrl.studies.full import FULL_SET
+
+    calls = []
+
+    def fake_study(name, store, s, out, *, started=None):
+        calls.append(("study", name, s.presets, s.rounds, s.episodes, str(out)))
+        if name == stop_at[0]:
+            raise stop_at[1]
+        (tmp_path / "root" / s.presets[0] / name).mkdir(parents=True, exist_ok=True)
+        return {"wall_s": 0.0}
+
+    def fake_train(store, configs, *, jobs, probed=frozenset(), progress=None, notify=None):
+        calls.append(("train", len(configs), frozenset(probed)))
+        return []
+
+    def fake_transfers(store, transfers, settings, *, jobs, progress=None, notify=None):
+        calls.append(("transfers", len(transfers)))
+        return []
+
+    import fedrl.studies as studies
+    real_synthetic = studies.byzantine_study
+    monkeypatch.setattr(studies, "byzantine_study", lambda: real_synthetic(dim=20, seeds=2))
+    monkeypatch.setattr(paper, "run_study", fake_study)
+    monkeypatch.setattr(paper, "transfers", lambda study, store, s: [None] * 16)
+    monkeypatch.setattr(parallel, "train_runs", fake_train)
+    monkeypatch.setattr(parallel, "train_transfers", fake_transfers)
+    root = tmp_path / "root"
+    args = ["study", "all", "--presets", "ieee30", "--seeds", "1", "--root", str(root),
+            "--jobs", str(jobs), "--quiet"]
+    stop_at = [None, None]
+    assert main(args) == 0
+    studies = [c for c in calls if c[0] == "study"]
+    assert [c[1] for c in studies] == list(FULL_SET)
+    assert all(c[2] == ("ieee30",) and c[5] == str(root / "ieee30") for c in studies)
+    assert [c[3:5] for c in studies if c[1] == "byzantine"] == [(20, 6)]
+    assert all(c[3:5] == (100, 10) for c in studies if c[1] != "byzantine")
+    if jobs == 2:
+        assert calls[0] == ("train", 24, paper.probed_keys(
+            "byzantine", Settings(presets=("ieee30",), seeds=1, rounds=20)))
+        assert calls[1] == ("transfers", 16)
+    else:
+        assert [c[0] for c in calls] == ["study"] * len(FULL_SET)
+    log = json.loads((root / "all.json").read_text())
+    (run,) = log["invocations"]
+    assert run["outcome"] == "finished" and run["to_train"] == 24
+    phases = [p["phase"] for p in run["phases"]]
+    assert phases == (["train ieee30"] if jobs == 2 else []) + \
+        [f"{st} ieee30" for st in FULL_SET] + ["byzantine synthetic"]
+    assert log["wall_s_total"] == run["wall_s"] >= sum(p["wall_s"] for p in run["phases"]) - 1
+    assert (root / "byzantine-synthetic" / "result.json").exists()
+    assert (root / "byzantine-synthetic" / "result.png").exists()
+    assert "brfed study all: " in capsys.readouterr().out
+
+    # each later invocation of the same set is logged after the earlier ones
+    for n, (exc, code, outcome) in enumerate(((KeyboardInterrupt(), 130, "interrupted"),
+                                              (parallel.StudyRunError("boom"), 3, "failed"))):
+        stop_at[:] = ["aggregation", exc]
+        assert main(args) == code
+        err = capsys.readouterr().err
+        assert "aggregation ieee30" in err and "the same command resumes" in err
+        log = json.loads((root / "all.json").read_text())
+        assert len(log["invocations"]) == n + 2
+        last = log["invocations"][-1]
+        assert last["outcome"] == f"{outcome} in aggregation ieee30"
+        assert [p["phase"] for p in last["phases"]][-1] == "detection ieee30"
+    # another set (other settings) starts a log of its own
+    stop_at[:] = [None, None]
+    assert main(args + ["--byzantine-rounds", "5"]) == 0
+    assert len(json.loads((root / "all.json").read_text())["invocations"]) == 1

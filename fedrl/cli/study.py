@@ -8,6 +8,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 from fedrl.cli.common import (
     EXIT_FAILED,
@@ -58,10 +59,39 @@ def _settings(args: argparse.Namespace):
                     transfer_init=args.transfer_init, env=env)
 
 
-def cmd_paper_study(args: argparse.Namespace) -> int:
+def _envs(args: argparse.Namespace) -> int:
+    """Env workers per training run: --envs, or the cores split between the --jobs runs."""
+    from fedrl.cli.train import auto_envs
+
+    envs = args.envs if args.envs is not None else (
+        auto_envs(6) if args.jobs == 1 else max(1, (os.cpu_count() or 1) // args.jobs))
+    if envs < 1:
+        raise InputError(f"--envs must be >= 1, got {envs}")
+    return envs
+
+
+def _progress_bar(total: int, desc: str, quiet: bool):
+    """A tqdm bar over ``total`` training rounds on stderr, and the store's progress callback
+    that advances it (rounds) and counts evaluations and transfers in its postfix."""
     from tqdm import tqdm
 
-    from fedrl.cli.train import auto_envs
+    bar = tqdm(total=total, desc=desc, unit="round", file=sys.stderr, disable=quiet,
+               dynamic_ncols=True)
+    done = {"policy": 0, "transfer": 0}
+
+    def progress(what: str, n: int) -> None:
+        if what == "round":
+            bar.update(n)
+            return
+        done[what] = done.get(what, 0) + n
+        parts = [f"{done['policy']} policies evaluated"]
+        if done["transfer"]:
+            parts.append(f"{done['transfer']} transfers trained")
+        bar.set_postfix_str(", ".join(parts), refresh=True)
+    return bar, progress
+
+
+def cmd_paper_study(args: argparse.Namespace) -> int:
     from fedrl.studies.paper import plan, probed_keys, run_study, transfers
     from fedrl.studies.parallel import StudyRunError, train_runs, train_transfers
     from fedrl.studies.runs import RunStore
@@ -79,12 +109,7 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
         check_writable(args.json, "--json")          # before the training runs, not after
     root = args.root
     writable_folder(root, "--root", create=not args.dry_run)   # a dry run makes nothing
-    # the default splits the cores between the runs training side by side
-    envs = args.envs if args.envs is not None else (
-        auto_envs(6) if args.jobs == 1 else max(1, (os.cpu_count() or 1) // args.jobs))
-    if envs < 1:
-        raise InputError(f"--envs must be >= 1, got {envs}")
-    store = RunStore(root, envs=envs)
+    store = RunStore(root, envs=_envs(args))
     todo = plan(args.study, s)
     missing = [c for c in todo if not store.is_finished(c)]
     if args.dry_run:
@@ -100,19 +125,8 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
             for c in out["configs"]:
                 print(f"  {'reuse' if c['finished'] else 'train'}  {c['folder']}")
         return EXIT_OK
-    bar = tqdm(total=sum(c.rounds for c in missing), desc=f"study {args.study}",
-               unit="round", file=sys.stderr, disable=args.quiet, dynamic_ncols=True)
-    done = {"policy": 0, "transfer": 0}
-
-    def progress(what: str, n: int) -> None:
-        if what == "round":
-            bar.update(n)
-            return
-        done[what] = done.get(what, 0) + n
-        parts = [f"{done['policy']} policies evaluated"]
-        if done["transfer"]:
-            parts.append(f"{done['transfer']} transfers trained")
-        bar.set_postfix_str(", ".join(parts), refresh=True)
+    bar, progress = _progress_bar(sum(c.rounds for c in missing), f"study {args.study}",
+                                  args.quiet)
     store.progress = progress
     store.notify = lambda msg: bar.write(f"brfed study: {msg}", file=sys.stderr)
     started = time.perf_counter()
@@ -147,6 +161,162 @@ def cmd_paper_study(args: argparse.Namespace) -> int:
                 print(fh.read())
     print(f"wrote {folder} (tables as .md and .csv, figures as .png, result.json) in "
           f"{payload['wall_s']:.0f} s")
+    return EXIT_OK
+
+
+def _hours(seconds: float) -> str:
+    if seconds >= 3600:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 60:.0f} min" if seconds >= 60 else f"{seconds:.0f} s"
+
+
+def cmd_full_set(args: argparse.Namespace) -> int:
+    """brfed study all: every study on each preset, in one store, at RESULTS.md's settings."""
+    from datetime import datetime, timezone
+
+    from fedrl.studies import byzantine_study, plot_byzantine
+    from fedrl.studies.full import (
+        SECONDS_PER_ROUND,
+        estimate_s,
+        full_set,
+        pending_transfers,
+        probed_of,
+        runs_of,
+    )
+    from fedrl.studies.paper import run_study, transfers
+    from fedrl.studies.parallel import StudyRunError, train_runs, train_transfers
+    from fedrl.studies.runs import RunStore
+    from fedrl.train.runfolder import atomic_write_text
+
+    s = _settings(args)
+    for name, v in (("--byzantine-rounds", args.byzantine_rounds),
+                    ("--byzantine-episodes", args.byzantine_episodes), ("--jobs", args.jobs)):
+        if v < 1:
+            raise InputError(f"{name} must be >= 1, got {v}")
+    root = args.root
+    writable_folder(root, "--root", create=not args.dry_run)
+    store = RunStore(root, envs=_envs(args))
+    parts = full_set(s, byzantine_rounds=args.byzantine_rounds,
+                     byzantine_episodes=args.byzantine_episodes)
+    runs = runs_of(parts)
+    missing = [c for c in runs if not store.is_finished(c)]
+    transfer_rounds = pending_transfers(store, parts)
+    estimate = estimate_s(missing, transfer_rounds)
+    if args.dry_run:
+        out = {"parts": [{"study": p.study, "preset": p.preset,
+                          "folder": os.path.join(root, p.preset, p.study),
+                          "runs": len(todo := [c for c in runs_of([p])]),
+                          "to_train": sum(not store.is_finished(c) for c in todo)}
+                         for p in parts],
+               "runs": len(runs), "to_train": len(missing),
+               "rounds_to_train": sum(c.rounds for c in missing),
+               "transfer_rounds_to_train": transfer_rounds,
+               "estimated_training_s": estimate, "seconds_per_round": SECONDS_PER_ROUND}
+        if args.json:
+            print(json.dumps(out))
+            return EXIT_OK
+        print(f"brfed study all: {len(parts)} studies ({len(s.presets)} presets), "
+              f"{len(runs)} training runs ({len(missing)} "
+              f"to train, {out['rounds_to_train']} rounds), the rest reused")
+        for p in out["parts"]:
+            print(f"  {p['study'] + ' ' + p['preset']:<24} {p['runs']:>3} runs, "
+                  f"{p['to_train']:>3} to train  -> {p['folder']}")
+        print("  byzantine (synthetic, 20 seeds)        no training"
+              f"  -> {os.path.join(root, 'byzantine-synthetic')}")
+        tr = ", ".join(f"{n} on {p}" for p, n in transfer_rounds.items() if n)
+        print(f"head-training rounds of the cross-MG transfers to make: {tr or 'none'}")
+        print(f"estimated training time: about {_hours(estimate)} on 2 idle cores ("
+              + ", ".join(f"{v:g} s a round on {k}" for k, v in SECONDS_PER_ROUND.items())
+              + ", measured by benchmarks/bench_train.py; the evaluations come on top)")
+        return EXIT_OK
+
+    bar, progress = _progress_bar(sum(c.rounds for c in missing), "study all", args.quiet)
+    store.progress = progress
+    store.notify = lambda msg: bar.write(f"brfed study: {msg}", file=sys.stderr)
+    ledger_path = Path(root) / "all.json"
+    started = time.perf_counter()
+    settings = {"presets": list(s.presets), "seeds": s.seeds, "rounds": s.rounds,
+                "episodes": s.episodes, "transfer_rounds": s.transfer_rounds,
+                "transfer_init": s.transfer_init, "byzantine_rounds": args.byzantine_rounds,
+                "byzantine_episodes": args.byzantine_episodes, "env": s.env or {}}
+    ledger = {"settings": settings, "invocations": []}
+    try:                       # a resumed set adds its invocation to the earlier ones' log
+        earlier = json.loads(ledger_path.read_text())
+        if earlier.get("settings") == settings:
+            ledger["invocations"] = list(earlier.get("invocations", []))
+    except (OSError, ValueError):
+        pass
+    this = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "jobs": args.jobs, "envs": store.envs, "runs": len(runs), "to_train": len(missing),
+            "phases": [], "wall_s": 0.0, "outcome": "running"}
+    ledger["invocations"].append(this)
+
+    def save(outcome: str | None = None) -> None:
+        this["wall_s"] = round(time.perf_counter() - started, 1)
+        if outcome is not None:
+            this["outcome"] = outcome
+        ledger["wall_s_total"] = round(sum(i["wall_s"] for i in ledger["invocations"]), 1)
+        atomic_write_text(ledger_path, json.dumps(ledger, indent=2) + "\n")
+
+    def record(phase: str, t0: float, folder: str | None = None) -> None:
+        this["phases"].append({"phase": phase, "folder": folder,
+                               "wall_s": round(time.perf_counter() - t0, 1)})
+        save()
+
+    current = "the first study"
+    try:
+        for preset in s.presets:
+            mine = [p for p in parts if p.preset == preset]
+            if args.jobs > 1:
+                current = f"the {preset} training runs"
+                t0 = time.perf_counter()
+                train_runs(store, [c for c in runs_of(mine) if not store.is_finished(c)],
+                           jobs=args.jobs, probed=probed_of(mine), progress=progress,
+                           notify=store.notify)
+                fl = [p for p in mine if p.study == "fl-vs-local"]
+                if fl:
+                    train_transfers(store, transfers("fl-vs-local", store, fl[0].settings),
+                                    fl[0].settings, jobs=args.jobs, progress=progress,
+                                    notify=store.notify)
+                record(f"train {preset}", t0)
+            for part in mine:
+                current = part.name
+                t0 = time.perf_counter()
+                out = os.path.join(root, preset)
+                run_study(part.study, store, part.settings, out, started=t0)
+                record(part.name, t0, os.path.join(out, part.study))
+                bar.write(f"brfed study all: {part.name} done, "
+                          f"{os.path.join(out, part.study)}", file=sys.stderr)
+        current = "the synthetic Byzantine study"
+        t0 = time.perf_counter()
+        folder = Path(root) / "byzantine-synthetic"
+        folder.mkdir(parents=True, exist_ok=True)
+        synthetic = byzantine_study()
+        synthetic["plot"] = str(plot_byzantine(synthetic, folder / "result.png"))
+        atomic_write_text(folder / "result.json", json.dumps(json_safe(synthetic), indent=2))
+        record("byzantine synthetic", t0, str(folder))
+    except StudyRunError as exc:
+        bar.close()
+        save(f"failed in {current}")
+        print(f"brfed study all: a run of {current} failed: {exc}; the finished runs are "
+              f"kept, the same command resumes (progress in {ledger_path})", file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        bar.close()
+        save(f"interrupted in {current}")
+        print(f"brfed study all: interrupted in {current}; finished rounds are checkpointed "
+              f"under {root}/runs and the same command resumes", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        bar.close()
+    save("finished")
+    if args.json:
+        print(json.dumps(ledger))
+        return EXIT_OK
+    print(f"brfed study all: {len(this['phases'])} parts in {_hours(this['wall_s'])} "
+          f"({len(missing)} runs trained, {len(runs) - len(missing)} reused); {ledger_path}:")
+    for ph in this["phases"]:
+        print(f"  {ph['phase']:<28} {_hours(ph['wall_s']):>8}  {ph['folder'] or ''}")
     return EXIT_OK
 
 
@@ -221,3 +391,29 @@ def add_parsers(sub) -> None:
             _common(p)
             p.add_argument("--json", action="store_true", help="print result.json's content")
         p.set_defaults(func=cmd_paper_study)
+    full = st_sub.add_parser(
+        "all", help="the whole set: every study above on each preset, as RESULTS.md ran them",
+        description="Every study on each preset in one store, at the settings of RESULTS.md "
+                    "(transfer 5 rounds; the Byzantine training 20 rounds and 6 evaluation "
+                    "episodes), then the synthetic Byzantine study: the ieee30 studies first "
+                    "(fl-vs-local, islanding, detection, aggregation, byzantine --training, "
+                    "privacy, sensitivity), then the ieee118 ones. Each writes "
+                    "ROOT/PRESET/STUDY/; ROOT/all.json logs each part's wall time as it ends. "
+                    "Runs shared by several studies are trained once; an interrupted set "
+                    "resumes where it stopped.",
+        epilog="Example: brfed study all --dry-run (the runs and an estimate of the training "
+               "time), then brfed study all --root studies. The whole set is about 70 runs a "
+               "preset; on 2 idle cores ~5 h of ieee30 and ~7 h of ieee118 training.")
+    _common(full)
+    full.set_defaults(transfer_rounds=5)
+    for action in full._actions:
+        if action.dest == "transfer_rounds":
+            action.help = ("fl-vs-local: head-training rounds of the cross-MG transfer (5, as "
+                           "in RESULTS.md; 0 skips it)")
+    full.add_argument("--byzantine-rounds", type=int, default=20, dest="byzantine_rounds",
+                      help="rounds of the Byzantine study's training runs (20)")
+    full.add_argument("--byzantine-episodes", type=int, default=6, dest="byzantine_episodes",
+                      help="held-out evaluation episodes of the Byzantine study's runs (6)")
+    full.add_argument("--json", action="store_true",
+                      help="print the plan (with --dry-run) or all.json's content as JSON")
+    full.set_defaults(func=cmd_full_set)

@@ -243,12 +243,14 @@ def transfers(study: str, store: RunStore, s: Settings) -> list[tuple[TrainConfi
     ``transfer_rounds > 0``; the runs must be finished)."""
     if study != "fl-vs-local" or s.transfer_rounds <= 0:
         return []
-    out = []
-    for p in s.presets:
-        for seed in range(s.seeds):
-            cfg = s.config(p, seed, mode="local")
-            out += [(cfg, i, j) for i, j in _pairs(len(_mg_names(store.run(cfg))))]
-    return out
+    return [t for p in s.presets for seed in range(s.seeds)
+            for t in run_transfers(store, s.config(p, seed, mode="local"))]
+
+
+def run_transfers(store: RunStore, cfg: TrainConfig) -> list[tuple[TrainConfig, int, int]]:
+    """The cross-MG transfers ``(cfg, src, dst)`` of the Non-FL run ``cfg`` (trained now if
+    it is not finished)."""
+    return [(cfg, i, j) for i, j in _pairs(len(_mg_names(store.run(cfg))))]
 
 
 def _pairs(n: int) -> list[tuple[int, int]]:
