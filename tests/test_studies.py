@@ -368,8 +368,9 @@ def test_study_all_dry_run_makes_nothing_and_counts_the_runs(tmp_path, capsys):
     from fedrl.cli import main
 
     root = tmp_path / "store"
-    assert main(["study", "all", "--presets", "ieee30", "--seeds", "1", "--root", str(root),
-                 "--dry-run", "--json"]) == 0
+    args = ["study", "all", "--presets", "ieee30", "--seeds", "1", "--root", str(root),
+            "--dry-run"]
+    assert main(args + ["--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert not root.exists()
     assert out["runs"] == out["to_train"] == 11 + 13         # 11 full runs, 13 Byzantine
@@ -377,11 +378,45 @@ def test_study_all_dry_run_makes_nothing_and_counts_the_runs(tmp_path, capsys):
     assert out["transfer_rounds_to_train"] == {"ieee30": 16 * 5}   # 4 MGs: 16 pairs
     assert out["estimated_training_s"] == pytest.approx(
         (11 * 100 + 13 * 20 + 16 * 5) * out["seconds_per_round"]["ieee30"])
-    assert [p["study"] for p in out["parts"]][:2] == ["fl-vs-local", "islanding"]
-    assert main(["study", "all", "--presets", "ieee30", "--seeds", "1", "--root", str(root),
-                 "--dry-run"]) == 0
+    rows = {r["study"]: r for r in out["parts"]}
+    assert list(rows)[:2] == ["fl-vs-local", "islanding"]
+    assert rows["islanding"]["runs"] == 2 and rows["islanding"]["new"] == 0  # fl-vs-local's
+    assert sum(r["new"] for r in out["parts"]) == sum(r["to_train"] for r in out["parts"]) \
+        == 24
+    assert main(args) == 0
     text = capsys.readouterr().out
-    assert "24 training runs (24 to train" in text and "estimated training time" in text
+    assert "24 training runs, 24 to train" in text and "estimated training time" in text
+    # shorter episodes: the estimate scales with the steps
+    assert main(args + ["--json", "--k-steps", "12"]) == 0
+    short = json.loads(capsys.readouterr().out)
+    assert short["estimated_training_s"] == pytest.approx(out["estimated_training_s"] / 4)
+    assert main(["study", "all", "--presets", "ieee30,ieee30", "--dry-run"]) == 2
+
+
+def test_the_dry_run_counts_a_finished_run_s_missing_transfers_and_trains_nothing(tmp_path,
+                                                                                  monkeypatch):
+    from fedrl.studies.full import full_set, pending_transfers
+    from fedrl.studies.paper import transfer_path
+
+    store = RunStore(tmp_path)
+    s = Settings(presets=("ieee30",), seeds=2, rounds=100, episodes=10, transfer_rounds=5)
+    parts = full_set(s)
+    done = s.config("ieee30", 0, mode="local")          # seed 0's Non-FL run finished
+    folder = store.folder(done)
+    (folder.root / "final").mkdir(parents=True)
+    (folder.root / "final" / "model.pt").write_bytes(b"")
+    mgs = {f"mg_{i}": {} for i in range(1, 4)}          # a 3-MG run: 9 pairs
+    (folder.root / "metrics.jsonl").write_text(json.dumps({"round": 0, "clients": mgs}) + "\n")
+    for src, dst in ((0, 0), (1, 2)):                   # two of them made already
+        path = transfer_path(folder.root, src, dst, s)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("{}")
+
+    def no_training(*a, **k):
+        raise AssertionError("the dry run trained a run")
+    monkeypatch.setattr(RunStore, "_train", no_training)
+    # seed 0: 9 - 2 pairs; seed 1 (not trained): every pair of a 4-MG cluster
+    assert pending_transfers(store, parts) == {"ieee30": (9 - 2 + 16) * 5}
 
 
 @pytest.mark.parametrize("jobs", [1, 2])
@@ -390,77 +425,103 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
     """The orchestration (the studies themselves are tested above): with --jobs 2 the
     preset's runs (the Byzantine attack runs with the probe) and transfers are made first,
     then every study runs on the preset's settings and writes ROOT/PRESET/STUDY; all.json
-    logs each part as it ends; Ctrl-C and a failed run end with their exit codes and the
-    log of the parts that finished."""
+    logs each part as it ends, one log per set of settings over its invocations; Ctrl-C and
+    a failure (a run's or any other, in a study or in the training) end with their exit codes
+    and the log of the parts that finished."""
+    import fedrl.studies as studies
     import fedrl.studies.paper as paper
     import fedrl.studies.parallel as parallel
     from fedrl.cli import main
     from fedrl.studies.full import FULL_SET
 
     calls = []
+    fail = {"study": None, "train": None}
 
     def fake_study(name, store, s, out, *, started=None):
         calls.append(("study", name, s.presets, s.rounds, s.episodes, str(out)))
-        if name == stop_at[0]:
-            raise stop_at[1]
-        (tmp_path / "root" / s.presets[0] / name).mkdir(parents=True, exist_ok=True)
+        if fail["study"] is not None and name == fail["study"][0]:
+            raise fail["study"][1]
         return {"wall_s": 0.0}
 
     def fake_train(store, configs, *, jobs, probed=frozenset(), progress=None, notify=None):
         calls.append(("train", len(configs), frozenset(probed)))
+        if fail["train"] is not None:
+            raise fail["train"]
         return []
 
     def fake_transfers(store, transfers, settings, *, jobs, progress=None, notify=None):
-        calls.append(("transfers", len(transfers)))
+        calls.append(("transfers", transfers, settings.transfer_rounds, settings.rounds))
         return []
 
-    import fedrl.studies as studies
     real_synthetic = studies.byzantine_study
     monkeypatch.setattr(studies, "byzantine_study", lambda: real_synthetic(dim=20, seeds=2))
     monkeypatch.setattr(paper, "run_study", fake_study)
-    monkeypatch.setattr(paper, "transfers", lambda study, store, s: [None] * 16)
+    monkeypatch.setattr(paper, "transfers",
+                        lambda study, store, s: [(study, s.transfer_rounds, s.presets)])
     monkeypatch.setattr(parallel, "train_runs", fake_train)
     monkeypatch.setattr(parallel, "train_transfers", fake_transfers)
     root = tmp_path / "root"
     args = ["study", "all", "--presets", "ieee30", "--seeds", "1", "--root", str(root),
             "--jobs", str(jobs), "--quiet"]
-    stop_at = [None, None]
     assert main(args) == 0
-    studies = [c for c in calls if c[0] == "study"]
-    assert [c[1] for c in studies] == list(FULL_SET)
-    assert all(c[2] == ("ieee30",) and c[5] == str(root / "ieee30") for c in studies)
-    assert [c[3:5] for c in studies if c[1] == "byzantine"] == [(20, 6)]
-    assert all(c[3:5] == (100, 10) for c in studies if c[1] != "byzantine")
+    studies_run = [c for c in calls if c[0] == "study"]
+    assert [c[1] for c in studies_run] == list(FULL_SET)
+    assert all(c[2] == ("ieee30",) and c[5] == str(root / "ieee30") for c in studies_run)
+    assert [c[3:5] for c in studies_run if c[1] == "byzantine"] == [(20, 6)]
+    assert all(c[3:5] == (100, 10) for c in studies_run if c[1] != "byzantine")
     if jobs == 2:
         assert calls[0] == ("train", 24, paper.probed_keys(
             "byzantine", Settings(presets=("ieee30",), seeds=1, rounds=20)))
-        assert calls[1] == ("transfers", 16)
+        # fl-vs-local's transfers, at its settings: 5 head-training rounds, runs of 100
+        assert calls[1] == ("transfers", [("fl-vs-local", 5, ("ieee30",))], 5, 100)
     else:
         assert [c[0] for c in calls] == ["study"] * len(FULL_SET)
     log = json.loads((root / "all.json").read_text())
-    (run,) = log["invocations"]
+    (one_set,) = log["sets"]
+    (run,) = one_set["invocations"]
     assert run["outcome"] == "finished" and run["to_train"] == 24
+    assert one_set["settings"]["byzantine_rounds"] == 20
     phases = [p["phase"] for p in run["phases"]]
     assert phases == (["train ieee30"] if jobs == 2 else []) + \
         [f"{st} ieee30" for st in FULL_SET] + ["byzantine synthetic"]
-    assert log["wall_s_total"] == run["wall_s"] >= sum(p["wall_s"] for p in run["phases"]) - 1
+    assert one_set["wall_s_total"] == run["wall_s"] >= sum(p["wall_s"] for p in run["phases"]) \
+        - 1
     assert (root / "byzantine-synthetic" / "result.json").exists()
     assert (root / "byzantine-synthetic" / "result.png").exists()
-    assert "brfed study all: " in capsys.readouterr().out
+    assert "brfed study all: 8 studies in" in capsys.readouterr().out
 
     # each later invocation of the same set is logged after the earlier ones
-    for n, (exc, code, outcome) in enumerate(((KeyboardInterrupt(), 130, "interrupted"),
-                                              (parallel.StudyRunError("boom"), 3, "failed"))):
-        stop_at[:] = ["aggregation", exc]
+    cases = [("study", KeyboardInterrupt(), 130, "interrupted in aggregation ieee30"),
+             ("study", parallel.StudyRunError("run X: boom"), 3,
+              "failed in aggregation ieee30: run X: boom"),
+             ("study", RuntimeError("no probe"), 3,
+              "failed in aggregation ieee30: RuntimeError: no probe")]
+    if jobs == 2:
+        cases.append(("train", parallel.StudyRunError("run Y: bust"), 3,
+                      "failed in the ieee30 training runs: run Y: bust"))
+    for n, (where, exc, code, outcome) in enumerate(cases):
+        fail.update(study=None, train=None)
+        fail[where] = ("aggregation", exc) if where == "study" else exc
         assert main(args) == code
         err = capsys.readouterr().err
-        assert "aggregation ieee30" in err and "the same command resumes" in err
-        log = json.loads((root / "all.json").read_text())
-        assert len(log["invocations"]) == n + 2
-        last = log["invocations"][-1]
-        assert last["outcome"] == f"{outcome} in aggregation ieee30"
-        assert [p["phase"] for p in last["phases"]][-1] == "detection ieee30"
-    # another set (other settings) starts a log of its own
-    stop_at[:] = [None, None]
+        assert outcome.split(": ")[0].split(" in ")[1] in err
+        assert "the same command resumes" in err
+        (one_set,) = json.loads((root / "all.json").read_text())["sets"]
+        assert len(one_set["invocations"]) == n + 2
+        last = one_set["invocations"][-1]
+        assert last["outcome"] == outcome
+        if where == "study":
+            assert [p["phase"] for p in last["phases"]][-1] == "detection ieee30"
+        else:
+            assert last["phases"] == []
+    # another set (other settings) gets a log of its own beside the first
+    fail.update(study=None, train=None)
     assert main(args + ["--byzantine-rounds", "5"]) == 0
-    assert len(json.loads((root / "all.json").read_text())["invocations"]) == 1
+    sets = json.loads((root / "all.json").read_text())["sets"]
+    assert [len(x["invocations"]) for x in sets] == [len(cases) + 1, 1]
+    # a log in the first release's one-set layout is kept as a set of its own
+    old = {"settings": {"presets": ["ieee30"], "jobs": 2}, "invocations": [{"wall_s": 5.0}]}
+    (root / "all.json").write_text(json.dumps(old))
+    assert main(args) == 0
+    sets = json.loads((root / "all.json").read_text())["sets"]
+    assert sets[0] == old and len(sets) == 2

@@ -44,6 +44,9 @@ def _settings(args: argparse.Namespace):
     bad = [p for p in presets if p not in PRESETS]
     if bad:
         raise InputError(f"--presets: {', '.join(bad)}; known: {', '.join(PRESETS)}")
+    twice = sorted({p for p in presets if presets.count(p) > 1})
+    if twice:
+        raise InputError(f"--presets: {', '.join(twice)} given more than once")
     for name, v, lo in (("--seeds", args.seeds, 1), ("--rounds", args.rounds, 1),
                         ("--episodes", args.episodes, 1),
                         ("--transfer-rounds", args.transfer_rounds, 0)):
@@ -172,21 +175,14 @@ def _hours(seconds: float) -> str:
 
 def cmd_full_set(args: argparse.Namespace) -> int:
     """brfed study all: every study on each preset, in one store, at RESULTS.md's settings."""
-    from datetime import datetime, timezone
-
-    from fedrl.studies import byzantine_study, plot_byzantine
     from fedrl.studies.full import (
         SECONDS_PER_ROUND,
         estimate_s,
         full_set,
         pending_transfers,
-        probed_of,
         runs_of,
     )
-    from fedrl.studies.paper import run_study, transfers
-    from fedrl.studies.parallel import StudyRunError, train_runs, train_transfers
     from fedrl.studies.runs import RunStore
-    from fedrl.train.runfolder import atomic_write_text
 
     s = _settings(args)
     for name, v in (("--byzantine-rounds", args.byzantine_rounds),
@@ -200,36 +196,61 @@ def cmd_full_set(args: argparse.Namespace) -> int:
                      byzantine_episodes=args.byzantine_episodes)
     runs = runs_of(parts)
     missing = [c for c in runs if not store.is_finished(c)]
+    if not args.dry_run:
+        return _run_full_set(args, s, store, parts, runs, missing)
     transfer_rounds = pending_transfers(store, parts)
-    estimate = estimate_s(missing, transfer_rounds)
-    if args.dry_run:
-        out = {"parts": [{"study": p.study, "preset": p.preset,
-                          "folder": os.path.join(root, p.preset, p.study),
-                          "runs": len(todo := [c for c in runs_of([p])]),
-                          "to_train": sum(not store.is_finished(c) for c in todo)}
-                         for p in parts],
-               "runs": len(runs), "to_train": len(missing),
-               "rounds_to_train": sum(c.rounds for c in missing),
-               "transfer_rounds_to_train": transfer_rounds,
-               "estimated_training_s": estimate, "seconds_per_round": SECONDS_PER_ROUND}
-        if args.json:
-            print(json.dumps(out))
-            return EXIT_OK
-        print(f"brfed study all: {len(parts)} studies ({len(s.presets)} presets), "
-              f"{len(runs)} training runs ({len(missing)} "
-              f"to train, {out['rounds_to_train']} rounds), the rest reused")
-        for p in out["parts"]:
-            print(f"  {p['study'] + ' ' + p['preset']:<24} {p['runs']:>3} runs, "
-                  f"{p['to_train']:>3} to train  -> {p['folder']}")
-        print("  byzantine (synthetic, 20 seeds)        no training"
-              f"  -> {os.path.join(root, 'byzantine-synthetic')}")
-        tr = ", ".join(f"{n} on {p}" for p, n in transfer_rounds.items() if n)
-        print(f"head-training rounds of the cross-MG transfers to make: {tr or 'none'}")
-        print(f"estimated training time: about {_hours(estimate)} on 2 idle cores ("
-              + ", ".join(f"{v:g} s a round on {k}" for k, v in SECONDS_PER_ROUND.items())
-              + ", measured by benchmarks/bench_train.py; the evaluations come on top)")
+    k_steps = (s.env or {}).get("k_steps", 48)
+    estimate = estimate_s(missing, transfer_rounds, k_steps=k_steps)
+    seen: set[str] = set()
+    rows = []
+    for p in parts:
+        mine = runs_of([p])
+        new = [c for c in mine if c.key() not in seen]
+        seen.update(c.key() for c in new)
+        rows.append({"study": p.study, "preset": p.preset,
+                     "folder": os.path.join(root, p.preset, p.study), "runs": len(mine),
+                     "new": len(new), "to_train": sum(not store.is_finished(c) for c in new)})
+    out = {"parts": rows, "runs": len(runs), "to_train": len(missing),
+           "rounds_to_train": sum(c.rounds for c in missing),
+           "transfer_rounds_to_train": transfer_rounds, "estimated_training_s": estimate,
+           "seconds_per_round": {p: SECONDS_PER_ROUND[p] * k_steps / 48 for p in s.presets}}
+    if args.json:
+        print(json.dumps(out))
         return EXIT_OK
+    reused = len(runs) - len(missing)
+    print(f"brfed study all: {len(parts)} studies on {', '.join(s.presets)}, {len(runs)} "
+          f"training runs, {len(missing)} to train ({out['rounds_to_train']} rounds)"
+          + (f", {reused} finished" if reused else ""))
+    print(f"  {'study':<24} {'runs':>4} {'new':>4} {'train':>5}  output")
+    for r in rows:
+        print(f"  {r['study'] + ' ' + r['preset']:<24} {r['runs']:>4} {r['new']:>4} "
+              f"{r['to_train']:>5}  {r['folder']}")
+    print(f"  {'byzantine synthetic':<24} {0:>4} {0:>4} {0:>5}  "
+          f"{os.path.join(root, 'byzantine-synthetic')}")
+    print("  (new: the runs no earlier study of the set needs; train: those of them not "
+          "finished)")
+    tr = ", ".join(f"{n} on {p}" for p, n in transfer_rounds.items() if n)
+    print(f"head-training rounds of the cross-MG transfers to make: {tr or 'none'}")
+    per = ", ".join(f"{v:.3g} s a round on {k}" for k, v in out["seconds_per_round"].items())
+    print(f"estimated training time: about {_hours(estimate)} on 2 idle cores ({per}: "
+          "benchmarks/bench_train.py's speed at 48 steps an episode"
+          + (f", scaled to {k_steps}" if k_steps != 48 else "") + "; the evaluations come on top)")
+    return EXIT_OK
 
+
+def _run_full_set(args: argparse.Namespace, s, store, parts: list, runs: list,
+                  missing: list) -> int:
+    """The set itself: per preset (its runs and transfers first with --jobs), each study,
+    then the synthetic Byzantine study; ROOT/all.json logs every part as it ends."""
+    from datetime import datetime, timezone
+
+    from fedrl.studies import byzantine_study, plot_byzantine
+    from fedrl.studies.full import probed_of, runs_of
+    from fedrl.studies.paper import run_study, transfers
+    from fedrl.studies.parallel import StudyRunError, train_runs, train_transfers
+    from fedrl.train.runfolder import atomic_write_text
+
+    root = args.root
     bar, progress = _progress_bar(sum(c.rounds for c in missing), "study all", args.quiet)
     store.progress = progress
     store.notify = lambda msg: bar.write(f"brfed study: {msg}", file=sys.stderr)
@@ -239,23 +260,32 @@ def cmd_full_set(args: argparse.Namespace) -> int:
                 "episodes": s.episodes, "transfer_rounds": s.transfer_rounds,
                 "transfer_init": s.transfer_init, "byzantine_rounds": args.byzantine_rounds,
                 "byzantine_episodes": args.byzantine_episodes, "env": s.env or {}}
-    ledger = {"settings": settings, "invocations": []}
-    try:                       # a resumed set adds its invocation to the earlier ones' log
+    # one log per set of settings: a resumed set adds its invocation to its earlier ones
+    ledger: dict = {"sets": []}
+    try:
         earlier = json.loads(ledger_path.read_text())
-        if earlier.get("settings") == settings:
-            ledger["invocations"] = list(earlier.get("invocations", []))
+        if isinstance(earlier, dict) and isinstance(earlier.get("sets"), list):
+            ledger = earlier
+        elif isinstance(earlier, dict) and "invocations" in earlier:   # one set's log (fccc73a)
+            ledger = {"sets": [earlier]}
     except (OSError, ValueError):
         pass
+    mine = next((x for x in ledger["sets"] if isinstance(x, dict)
+                 and x.get("settings") == settings), None)
+    if mine is None:
+        mine = {"settings": settings, "invocations": []}
+        ledger["sets"].append(mine)
+    mine.setdefault("invocations", [])
     this = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "jobs": args.jobs, "envs": store.envs, "runs": len(runs), "to_train": len(missing),
             "phases": [], "wall_s": 0.0, "outcome": "running"}
-    ledger["invocations"].append(this)
+    mine["invocations"].append(this)
 
     def save(outcome: str | None = None) -> None:
         this["wall_s"] = round(time.perf_counter() - started, 1)
         if outcome is not None:
             this["outcome"] = outcome
-        ledger["wall_s_total"] = round(sum(i["wall_s"] for i in ledger["invocations"]), 1)
+        mine["wall_s_total"] = round(sum(i.get("wall_s", 0.0) for i in mine["invocations"]), 1)
         atomic_write_text(ledger_path, json.dumps(ledger, indent=2) + "\n")
 
     def record(phase: str, t0: float, folder: str | None = None) -> None:
@@ -263,23 +293,25 @@ def cmd_full_set(args: argparse.Namespace) -> int:
                                "wall_s": round(time.perf_counter() - t0, 1)})
         save()
 
+    save()                                   # the invocation is on record from its start
     current = "the first study"
     try:
         for preset in s.presets:
-            mine = [p for p in parts if p.preset == preset]
+            here = [p for p in parts if p.preset == preset]
             if args.jobs > 1:
                 current = f"the {preset} training runs"
                 t0 = time.perf_counter()
-                train_runs(store, [c for c in runs_of(mine) if not store.is_finished(c)],
-                           jobs=args.jobs, probed=probed_of(mine), progress=progress,
+                train_runs(store, [c for c in runs_of(here) if not store.is_finished(c)],
+                           jobs=args.jobs, probed=probed_of(here), progress=progress,
                            notify=store.notify)
-                fl = [p for p in mine if p.study == "fl-vs-local"]
+                fl = [p for p in here if p.study == "fl-vs-local"]
                 if fl:
+                    current = f"the {preset} cross-MG transfers"
                     train_transfers(store, transfers("fl-vs-local", store, fl[0].settings),
                                     fl[0].settings, jobs=args.jobs, progress=progress,
                                     notify=store.notify)
                 record(f"train {preset}", t0)
-            for part in mine:
+            for part in here:
                 current = part.name
                 t0 = time.perf_counter()
                 out = os.path.join(root, preset)
@@ -295,32 +327,34 @@ def cmd_full_set(args: argparse.Namespace) -> int:
         synthetic["plot"] = str(plot_byzantine(synthetic, folder / "result.png"))
         atomic_write_text(folder / "result.json", json.dumps(json_safe(synthetic), indent=2))
         record("byzantine synthetic", t0, str(folder))
-    except StudyRunError as exc:
-        bar.close()
-        save(f"failed in {current}")
-        print(f"brfed study all: a run of {current} failed: {exc}; the finished runs are "
-              f"kept, the same command resumes (progress in {ledger_path})", file=sys.stderr)
-        return EXIT_FAILED
     except KeyboardInterrupt:
         bar.close()
         save(f"interrupted in {current}")
         print(f"brfed study all: interrupted in {current}; finished rounds are checkpointed "
               f"under {root}/runs and the same command resumes", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except Exception as exc:     # a run or a study failed: log it, keep what finished
+        bar.close()
+        why = str(exc) if isinstance(exc, StudyRunError) else f"{type(exc).__name__}: {exc}"
+        save(f"failed in {current}: {why}")
+        print(f"brfed study all: {current} failed: {why}; the finished runs are kept and the "
+              f"same command resumes (log in {ledger_path})", file=sys.stderr)
+        return EXIT_FAILED
     finally:
         bar.close()
     save("finished")
     if args.json:
-        print(json.dumps(ledger))
+        print(json.dumps(this))
         return EXIT_OK
-    print(f"brfed study all: {len(this['phases'])} parts in {_hours(this['wall_s'])} "
-          f"({len(missing)} runs trained, {len(runs) - len(missing)} reused); {ledger_path}:")
+    studies = sum(not ph["phase"].startswith("train ") for ph in this["phases"])
+    print(f"brfed study all: {studies} studies in {_hours(this['wall_s'])} ({len(missing)} "
+          f"runs trained, {len(runs) - len(missing)} reused); {ledger_path}:")
     for ph in this["phases"]:
         print(f"  {ph['phase']:<28} {_hours(ph['wall_s']):>8}  {ph['folder'] or ''}")
     return EXIT_OK
 
 
-def _common(p: argparse.ArgumentParser, byzantine: bool = False) -> None:
+def _common(p: argparse.ArgumentParser, byzantine: bool = False, whole: bool = False) -> None:
     p.add_argument("--presets", default="ieee30,ieee118",
                    help="comma-separated clusters (ieee30,ieee118)")
     if byzantine:
@@ -333,7 +367,8 @@ def _common(p: argparse.ArgumentParser, byzantine: bool = False) -> None:
     p.add_argument("--episodes", type=int, default=10,
                    help="held-out evaluation episodes per run (10)")
     p.add_argument("--transfer-rounds", type=int, default=10, dest="transfer_rounds",
-                   help="fl-vs-local: head-training rounds of the cross-MG transfer (10; 0 "
+                   help="fl-vs-local: head-training rounds of the cross-MG transfer "
+                        f"({5 if whole else 10}{', as in RESULTS.md' if whole else ''}; 0 "
                         "skips it)")
     p.add_argument("--transfer-init", type=finite_float, default=0.5, dest="transfer_init",
                    help="fl-vs-local: the MTD amplitude in [0, 1] the transfer's fresh head "
@@ -343,16 +378,24 @@ def _common(p: argparse.ArgumentParser, byzantine: bool = False) -> None:
                    help="steps per episode (the paper's 48; smaller only to try a study "
                         "quickly)")
     p.add_argument("--root", default="studies",
-                   help="where runs (ROOT/runs) and study outputs (ROOT/STUDY) go (studies)")
+                   help="where runs (ROOT/runs) and study outputs (ROOT/PRESET/STUDY, "
+                        "ROOT/all.json) go (studies)" if whole else
+                        "where runs (ROOT/runs) and study outputs (ROOT/STUDY) go (studies)")
     p.add_argument("--envs", type=int, default=None,
                    help="worker processes per training run (with --jobs 1: 2 on 2+ cores; "
                         "else the cores divided by --jobs)")
     p.add_argument("--jobs", type=int, default=1,
-                   help="training runs side by side, each in its own process (1): the "
+                   help="training runs side by side, each in its own process (1): a "
+                        "preset's unfinished runs of every study, then its cross-MG "
+                        "transfers, are made first, N at a time, then its studies evaluate "
+                        "them (serially)" if whole else
+                        "training runs side by side, each in its own process (1): the "
                         "study's unfinished runs, then fl-vs-local's cross-MG transfers, are "
                         "made first, N at a time, then the study evaluates them (serially)")
     p.add_argument("--dry-run", action="store_true", dest="dry_run",
-                   help="list the runs the study needs and which are already finished")
+                   help="count each study's runs, those still to train, and estimate the "
+                        "training time; train nothing" if whole else
+                        "list the runs the study needs and which are already finished")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -395,21 +438,18 @@ def add_parsers(sub) -> None:
         "all", help="the whole set: every study above on each preset, as RESULTS.md ran them",
         description="Every study on each preset in one store, at the settings of RESULTS.md "
                     "(transfer 5 rounds; the Byzantine training 20 rounds and 6 evaluation "
-                    "episodes), then the synthetic Byzantine study: the ieee30 studies first "
-                    "(fl-vs-local, islanding, detection, aggregation, byzantine --training, "
-                    "privacy, sensitivity), then the ieee118 ones. Each writes "
-                    "ROOT/PRESET/STUDY/; ROOT/all.json logs each part's wall time as it ends. "
-                    "Runs shared by several studies are trained once; an interrupted set "
-                    "resumes where it stopped.",
+                    "episodes), then the synthetic Byzantine study: on each preset in turn "
+                    "(ieee30 first) fl-vs-local, islanding, detection, aggregation, byzantine "
+                    "--training, privacy, sensitivity. Each writes ROOT/PRESET/STUDY/; "
+                    "ROOT/all.json logs each part's wall time as it ends, over every "
+                    "invocation. Runs shared by several studies are trained once; an "
+                    "interrupted or failed set resumes where it stopped.",
         epilog="Example: brfed study all --dry-run (the runs and an estimate of the training "
-               "time), then brfed study all --root studies. The whole set is about 70 runs a "
-               "preset; on 2 idle cores ~5 h of ieee30 and ~7 h of ieee118 training.")
-    _common(full)
+               "time), then brfed study all --root studies. From an empty store the whole set "
+               "is 72 runs a preset (33 of 100 rounds, 39 of 20): on 2 idle cores about 2.9 h "
+               "of ieee30 and 4.4 h of ieee118 training, the evaluations on top.")
+    _common(full, whole=True)
     full.set_defaults(transfer_rounds=5)
-    for action in full._actions:
-        if action.dest == "transfer_rounds":
-            action.help = ("fl-vs-local: head-training rounds of the cross-MG transfer (5, as "
-                           "in RESULTS.md; 0 skips it)")
     full.add_argument("--byzantine-rounds", type=int, default=20, dest="byzantine_rounds",
                       help="rounds of the Byzantine study's training runs (20)")
     full.add_argument("--byzantine-episodes", type=int, default=6, dest="byzantine_episodes",

@@ -2,7 +2,7 @@
 settings of RESULTS.md, over one run store (``brfed study all``).
 
 The plan goes preset by preset (the 30-bus tables are ready before the 118-bus runs start)
-and, within a preset, in the order RESULTS.md gives the studies. Runs shared between studies
+and, within a preset, in the order RESULTS.md gives the 30-bus studies. Runs shared between studies
 (the FL runs are fl-vs-local's, islanding's, detection's, aggregation's, privacy's and
 sensitivity's) appear once in :func:`runs_of`; the Byzantine study trains shorter runs of its
 own (``byzantine_rounds``, 20 in RESULTS.md). Each part writes ``OUT/<preset>/<study>/``.
@@ -94,9 +94,12 @@ def pending_transfers(store: RunStore, parts: list[Part]) -> dict[str, int]:
     return out
 
 
-def estimate_s(runs: list[TrainConfig], transfer_rounds: dict[str, int]) -> float:
+def estimate_s(runs: list[TrainConfig], transfer_rounds: dict[str, int], *,
+               k_steps: int = 48) -> float:
     """Training time of ``runs`` (the unfinished ones) and of ``transfer_rounds[preset]``
-    head-training rounds of cross-MG transfers, at :data:`SECONDS_PER_ROUND`; evaluations
-    are not included."""
-    return float(sum(c.rounds * SECONDS_PER_ROUND.get(c.preset, 3.7) for c in runs)
-                 + sum(n * SECONDS_PER_ROUND.get(p, 3.7) for p, n in transfer_rounds.items()))
+    head-training rounds of cross-MG transfers, at :data:`SECONDS_PER_ROUND` scaled from the
+    paper's 48 steps an episode to ``k_steps``; evaluations are not included."""
+    scale = k_steps / 48
+    return float(sum(c.rounds * SECONDS_PER_ROUND.get(c.preset, 3.7) for c in runs) * scale
+                 + sum(n * SECONDS_PER_ROUND.get(p, 3.7) for p, n in transfer_rounds.items())
+                 * scale)
