@@ -170,6 +170,41 @@ def test_more_environment_copies_change_the_speed_not_the_result(calibration30, 
     two.close()
 
 
+def test_worker_updates_of_a_label_flipping_client_resume_as_one_process_runs(calibration30,
+                                                                              tmp_path,
+                                                                              monkeypatch):
+    """The workers' PPO updates with a Byzantine client that trains on negated rewards,
+    across a checkpoint and a resume at two copies: the rounds and final models of one
+    process running straight through (the resumed trainer's process neither acts nor
+    updates)."""
+    import fedrl.agent.rollout as rollout
+    import fedrl.train.loop as loop
+    kw = {"episodes": 2, "rounds": 2, "byzantine": 1, "byz_attack": "label_flip",
+          "env": {"k_steps": 12}}
+    full = _trainer(calibration30, run=RunFolder(tmp_path / "one"), **kw)
+    full.train()
+
+    def not_here(*args):
+        raise AssertionError("the trainer's process did a worker's job")
+    monkeypatch.setattr(rollout, "act", not_here)
+    monkeypatch.setattr(loop, "ppo_update", not_here)
+    part = _trainer(calibration30, run=RunFolder(tmp_path / "two"), envs=2, **kw)
+    part.train(rounds=1)
+    part.close()
+    again = _trainer(calibration30, run=RunFolder(tmp_path / "two"), envs=2, **kw)
+    done, state = again.run.latest_checkpoint()
+    assert done == 1
+    again.load_state_dict(state)
+    again.train()
+    assert [_strip(r) for r in again.run.read_metrics()] == \
+        [_strip(r) for r in full.run.read_metrics()]
+    for a, b in zip(full.clients, again.clients):
+        assert all(torch.equal(x, y) for x, y in zip(a.model.state_dict().values(),
+                                                     b.model.state_dict().values()))
+    full.close()
+    again.close()
+
+
 def test_environment_workers_leave_ctrl_c_to_the_trainer_and_close_mid_rollout(calibration30):
     """Ctrl-C reaches the whole process group; the workers ignore it from birth (their
     SIGINT disposition, read from /proc), so only the trainer answers, with one line and a
