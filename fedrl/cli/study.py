@@ -455,5 +455,5 @@ def add_parsers(sub) -> None:
     full.add_argument("--byzantine-episodes", type=int, default=6, dest="byzantine_episodes",
                       help="held-out evaluation episodes of the Byzantine study's runs (6)")
     full.add_argument("--json", action="store_true",
-                      help="print the plan (with --dry-run) or all.json's content as JSON")
+                      help="print the plan (with --dry-run) or this invocation's log as JSON")
     full.set_defaults(func=cmd_full_set)

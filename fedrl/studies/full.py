@@ -12,7 +12,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from fedrl.studies.paper import Settings, plan, probed_keys, run_transfers, transfer_path
+from fedrl.studies.paper import (
+    Settings,
+    plan,
+    probed_keys,
+    run_transfers,
+    transfer_path,
+    unique_configs,
+)
 from fedrl.studies.runs import RunStore
 from fedrl.train.config import TrainConfig
 
@@ -59,18 +66,12 @@ def full_set(s: Settings, *, byzantine_rounds: int = 20,
 
 def runs_of(parts: list[Part]) -> list[TrainConfig]:
     """Every training run the parts need, each once, in the order the parts first need it."""
-    seen, out = set(), []
-    for part in parts:
-        for cfg in plan(part.study, part.settings):
-            if cfg.key() not in seen:
-                seen.add(cfg.key())
-                out.append(cfg)
-    return out
+    return unique_configs([c for part in parts for c in plan(part.study, part.settings)])
 
 
 def probed_of(parts: list[Part]) -> set[str]:
     """The keys of the runs that train with the aggregation probe (the Byzantine parts')."""
-    return set().union(*(probed_keys(p.study, p.settings) for p in parts)) if parts else set()
+    return set().union(*(probed_keys(p.study, p.settings) for p in parts))
 
 
 def pending_transfers(store: RunStore, parts: list[Part]) -> dict[str, int]:
@@ -99,7 +100,9 @@ def estimate_s(runs: list[TrainConfig], transfer_rounds: dict[str, int], *,
     """Training time of ``runs`` (the unfinished ones) and of ``transfer_rounds[preset]``
     head-training rounds of cross-MG transfers, at :data:`SECONDS_PER_ROUND` scaled from the
     paper's 48 steps an episode to ``k_steps``; evaluations are not included."""
-    scale = k_steps / 48
-    return float(sum(c.rounds * SECONDS_PER_ROUND.get(c.preset, 3.7) for c in runs) * scale
-                 + sum(n * SECONDS_PER_ROUND.get(p, 3.7) for p, n in transfer_rounds.items())
-                 * scale)
+    rounds = {p: 0 for p in SECONDS_PER_ROUND}
+    for c in runs:
+        rounds[c.preset] += c.rounds
+    for p, n in transfer_rounds.items():
+        rounds[p] += n
+    return float(sum(n * SECONDS_PER_ROUND[p] for p, n in rounds.items()) * k_steps / 48)

@@ -200,8 +200,13 @@ def plan(study: str, s: Settings) -> list[TrainConfig]:
                     + [s.config(p, seed, dp_sigma=x) for x in (0.01, 0.05)]
             elif study == "privacy":
                 out += [s.config(p, seed, dp_sigma=x) for x in DP_SIGMAS]
+    return unique_configs(out)
+
+
+def unique_configs(configs: list[TrainConfig]) -> list[TrainConfig]:
+    """``configs`` without repeats (by :meth:`TrainConfig.key`), in first-seen order."""
     seen, unique = set(), []
-    for c in out:
+    for c in configs:
         if c.key() not in seen:
             seen.add(c.key())
             unique.append(c)
