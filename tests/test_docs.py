@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -69,3 +70,29 @@ def test_the_readme_training_table_is_bench_train_json_rounded_once():
             fig = summary[key][column]
             assert cell == f"{fig['mean']:.3f} ± {fig['std']:.3f}", (key, column, cell)
     assert seen == set(README_TRAIN_ROWS.values())
+
+
+def test_the_readme_ablation_table_is_evaluate_ablations_json():
+    """The ablation table's paired differences against max_mtd are those of
+    ``evaluate_ablations.json`` (per seed, rounded once), and its deployed row is the same
+    evaluation as ``bench_train.json``'s (the same runs, bit for bit)."""
+    import json
+    data = json.loads((ROOT / "benchmarks" / "results" / "evaluate_ablations.json").read_text())
+    evals = [r["evaluation"]["policies"] for r in sorted(data["runs"], key=lambda r: r["seed"])]
+    bench = json.loads((ROOT / "benchmarks" / "results" / "bench_train.json").read_text())
+    assert np.mean([e["trained"]["mean_reward"] for e in evals]) == pytest.approx(
+        bench["ieee30"]["summary"]["trained"]["mean_reward"]["mean"], abs=1e-12)
+    seen = set()
+    for line in (ROOT / "README.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) != 4 or not cells[0].endswith("`)") or "`trained" not in cells[0]:
+            continue
+        key = cells[0].rsplit("`", 2)[1]
+        seen.add(key)
+        dr = [e[key]["mean_reward"] - e["max_mtd"]["mean_reward"] for e in evals]
+        dc = [e[key]["stealthy_burst_recall"] - e["max_mtd"]["stealthy_burst_recall"]
+              for e in evals]
+        assert cells[1] == ", ".join(f"{x:+.3f}" for x in dr) + f" (mean {np.mean(dr):+.3f})"
+        assert cells[2] == ", ".join(f"{x:+.3f}" for x in dc)
+        assert cells[3] == f"{100 * np.mean([e[key]['islanded_fraction'] for e in evals]):.1f} %"
+    assert seen == {"trained", "trained_full_mtd", "trained_no_island", "trained_mtd_only"}

@@ -273,6 +273,41 @@ def test_a_beta_amplitude_run_trains_and_its_deployed_amplitude_is_the_mode(cali
     tr.close()
 
 
+def test_the_ablations_override_only_their_part_of_the_mean_action(calibration30):
+    from fedrl.env import make_env
+    from fedrl.train.evaluate import ABLATIONS, TrainedPolicy, evaluate
+    tr = _trainer(calibration30, rounds=1)
+    tr.train()
+    state = tr.final_state()
+    tr.close()
+    env = make_env("ieee30", seed=0, calibration=state["calibration"])
+    obs, _ = env.reset(seed=11)
+    acts = {name: TrainedPolicy.from_final(state, seed=5, ablation=name)(env, obs, {})
+            for name in ABLATIONS}
+    base = TrainedPolicy.from_final(state, seed=5)(env, obs, {})
+    for a, amap in zip(state["agents"], TrainedPolicy.from_final(state).action_maps):
+        sl, hi = amap.amplitude, amap.high[amap.amplitude]
+        full = acts["trained_full_mtd"][a]
+        # the same coins: each device at its full set-point in the direction trained drew
+        assert np.array_equal(full[sl], np.sign(base[a][sl]) * hi)
+        assert np.array_equal(np.delete(full, np.r_[sl]), np.delete(base[a], np.r_[sl]))
+        no_island = acts["trained_no_island"][a]
+        assert no_island[-1] == 0.0 and np.array_equal(no_island[:-1], base[a][:-1])
+        only = acts["trained_mtd_only"][a]
+        assert np.array_equal(only[sl], base[a][sl])
+        assert not np.delete(only, np.r_[sl]).any()
+    ev = evaluate(state, episodes=1, baselines=("max_mtd",), trained=ABLATIONS)
+    assert list(ev["policies"]) == [*ABLATIONS, "max_mtd"]
+    for name in ("trained_no_island", "trained_mtd_only"):
+        assert ev["policies"][name]["islanded_fraction"] == 0.0
+    assert ev["policies"]["trained_full_mtd"]["mtd_effort"] == pytest.approx(
+        ev["policies"]["max_mtd"]["mtd_effort"])
+    with pytest.raises(ValueError, match="unknown trained variants"):
+        evaluate(state, episodes=1, baselines=(), trained=("trained_max",))
+    with pytest.raises(ValueError, match="mean action"):
+        TrainedPolicy.from_final(state, deterministic=False, ablation="trained_full_mtd")
+
+
 # ---------------------------------------------------------------------------- the CLI
 def run(capsys, *argv):
     code = main(list(argv))
@@ -356,6 +391,10 @@ def test_train_and_evaluate_end_to_end(capsys, tmp_path):
     here = json.dumps(json_safe(evaluate(final, episodes=1, workers=1)), sort_keys=True)
     assert json.dumps(json_safe(evaluate(final, episodes=1, workers=3)), sort_keys=True) == here
     assert json.dumps(json_safe(d), sort_keys=True) == here
+    from fedrl.train.evaluate import ABLATIONS
+    code, text, _ = run(capsys, "evaluate", str(out), "--episodes", "1", "--ablations")
+    rows = {line.split()[0] for line in text.splitlines()[2:]}
+    assert code == 0 and rows == {*d["policies"], *ABLATIONS}
 
 
 def test_a_killed_run_resumes_and_matches_an_uninterrupted_one(tmp_path):

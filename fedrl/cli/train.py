@@ -244,33 +244,42 @@ def _finish(args: argparse.Namespace, cfg, run) -> int:
 
 
 def _evaluate(run, episodes: int, seed: int | None, quiet: bool,
-              workers: int | None = None) -> dict:
-    """The run's evaluation against the baselines; ``workers`` processes evaluate a policy each
-    at a time (the same numbers as one; default one per core this process may use)."""
+              workers: int | None = None, ablations: bool = False) -> dict:
+    """The run's evaluation against the baselines (and the ablations of its mean action);
+    ``workers`` processes evaluate a policy each at a time (the same numbers as one; default
+    one per core this process may use)."""
     from tqdm import tqdm
 
-    from fedrl.train.evaluate import BASELINES, EVAL_SEED, evaluate
+    from fedrl.train.config import TrainConfig
+    from fedrl.train.evaluate import ABLATIONS, BASELINES, EVAL_SEED, evaluate
     from fedrl.train.runfolder import RunFolderError
 
     try:
         final = run.load_final()
     except RunFolderError as exc:
         raise InputError(str(exc)) from None
-    with tqdm(total=2 + len(BASELINES), desc="evaluating", unit="policy", file=sys.stderr,
-              disable=quiet, leave=False) as bar:
+    trained = ("trained", "trained_sampled")
+    if ablations:
+        if TrainConfig.from_dict(final["config"]).mtd_action != "amplitude":
+            raise InputError("--ablations needs a run trained with the amplitude action map "
+                             "(mtd_action = 'amplitude', the default)")
+        trained += ABLATIONS
+    with tqdm(total=len(trained) + len(BASELINES), desc="evaluating", unit="policy",
+              file=sys.stderr, disable=quiet, leave=False) as bar:
         return evaluate(final, episodes=episodes, seed=EVAL_SEED if seed is None else seed,
-                        progress=lambda name: bar.update(1),
+                        progress=lambda name: bar.update(1), trained=trained,
                         workers=len(os.sched_getaffinity(0)) if workers is None else workers)
 
 
 def _print_evaluation(result: dict) -> None:
     print(f"{result['preset']} ({result['mode']}), {result['episodes']} held-out episodes "
           f"from seed {result['seed']}, mean over the microgrids:")
-    head = (f"{'policy':>10} {'reward':>8} {'recall':>7} {'stl.bur':>8} {'spr.bur':>8} "
+    w = max(10, *(len(name) for name in result["policies"]))
+    head = (f"{'policy':>{w}} {'reward':>8} {'recall':>7} {'stl.bur':>8} {'spr.bur':>8} "
             f"{'prec.':>6} {'FPR':>6} {'eta_q':>6} {'dC %':>6} {'shed MWh':>9} {'islanded':>9}")
     print(head)
     for name, p in result["policies"].items():
-        print(f"{name:>10} {p['mean_reward']:>8.3f} {p['step_recall']:>7.3f} "
+        print(f"{name:>{w}} {p['mean_reward']:>8.3f} {p['step_recall']:>7.3f} "
               f"{p['stealthy_burst_recall']:>8.3f} {p['sparse_burst_recall']:>8.3f} "
               f"{p['precision']:>6.3f} {p['mean_fpr']:>6.3f} {p['eta_q']:>6.3f} "
               f"{p['delta_cost_pct']:>6.1f} {p['shed_mwh']:>9.2f} "
@@ -287,7 +296,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     run = RunFolder(args.run)
     if not run.root.is_dir():
         raise InputError(f"{args.run} is not a run folder")
-    result = _evaluate(run, args.episodes, args.seed, quiet=args.json)
+    result = _evaluate(run, args.episodes, args.seed, quiet=args.json, ablations=args.ablations)
     if args.plot:
         from fedrl.plots import plot_evaluation
         result["plot"] = str(plot_evaluation(result, args.plot))
@@ -395,5 +404,12 @@ def add_parsers(sub) -> None:
                     help="the first held-out episode seed (default 1000003, never used in "
                          "training)")
     ev.add_argument("--plot", metavar="PNG", help="bar charts of the policies side by side")
+    ev.add_argument("--ablations", action="store_true",
+                    help="also run the learned mean action taken apart, on the same episodes "
+                         "and D-FACTS directions: trained_full_mtd (every amplitude at 1, "
+                         "the rest as learned), trained_no_island (never asks to island), "
+                         "trained_mtd_only (the learned amplitude, no battery, tie or "
+                         "islanding request): where the defender gains or loses against "
+                         "max_mtd")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=cmd_evaluate)

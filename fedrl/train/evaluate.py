@@ -11,6 +11,13 @@ run's environment and calibration) and is summarised by the same code. The JSON 
 ``delta_cost_pct``, ``shed_mwh`` (per episode), ``certified_pd`` (the chi-squared test's
 exact detection probability of a stealthy step under the chosen MTD, averaged),
 ``islanding`` (``tab:island_real``) and ``per_mg``.
+
+Ablations (``brfed evaluate --ablations``; :data:`ABLATIONS`) take the learned mean action apart
+to show where the defender gains or loses against ``max_mtd``: ``trained_full_mtd`` (every
+D-FACTS amplitude at 1, the battery, tie and islanding entries as learned),
+``trained_no_island`` (as learned, but never asking to island) and ``trained_mtd_only`` (the
+learned amplitude, nothing else: no battery or tie request, connected). They draw the same
+D-FACTS directions as ``trained`` in the same episodes, so their differences are paired.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from fedrl.train.config import TrainConfig
 
 BASELINES = ("zero", "random", "max_mtd", "eta_rule")
 EVAL_SEED = 1_000_003          # held out: training episodes use seeds drawn from the run seed
+ABLATIONS = ("trained_full_mtd", "trained_no_island", "trained_mtd_only")
 
 
 class TrainedPolicy:
@@ -35,23 +43,33 @@ class TrainedPolicy:
     action (``deterministic``) or a draw from the policy PPO trained (from ``seed``). With the
     default amplitude map (:class:`fedrl.agent.networks.ActionMap`) the D-FACTS directions are
     drawn by the actuator in both cases: the mean policy fixes how far each device moves, not
-    which way, so the target still moves."""
+    which way, so the target still moves. ``ablation`` (one of :data:`ABLATIONS`, with the
+    mean action and the amplitude map) overrides part of the action as the module docstring
+    says."""
 
     def __init__(self, models: list[ActorCritic], normalizers: list[RunningMeanStd],
                  agents: list[str], action_maps: list[ActionMap], *,
-                 deterministic: bool = True, seed: int = 0) -> None:
+                 deterministic: bool = True, seed: int = 0, ablation: str | None = None) -> None:
+        if ablation is not None:
+            if ablation not in ABLATIONS:
+                raise ValueError(f"unknown ablation {ablation!r}; choose from "
+                                 f"{', '.join(ABLATIONS)}")
+            if not deterministic or any(m.amplitude is None for m in action_maps):
+                raise ValueError("the ablations take apart the mean action of a run trained "
+                                 "with the amplitude map (mtd_action = 'amplitude')")
         self.models = models
         self.normalizers = normalizers
         self.agents = agents
         self.action_maps = action_maps
         self.deterministic = deterministic
+        self.ablation = ablation
         self.generator = torch.Generator().manual_seed(seed)
         self.coins = np.random.default_rng(seed)
-        self.__name__ = "trained" if deterministic else "trained_sampled"
+        self.__name__ = ablation or ("trained" if deterministic else "trained_sampled")
 
     @classmethod
     def from_final(cls, state: dict, *, deterministic: bool = True,
-                   seed: int = 0) -> TrainedPolicy:
+                   seed: int = 0, ablation: str | None = None) -> TrainedPolicy:
         cfg = TrainConfig.from_dict(state["config"])
         crit = len(state["agents"]) if cfg.critic == "central" else 1
         models, norms, maps = [], [], []
@@ -71,7 +89,7 @@ class TrainedPolicy:
             norms.append(rms)
             maps.append(amap)
         return cls(models, norms, state["agents"], maps, deterministic=deterministic,
-                   seed=seed)
+                   seed=seed, ablation=ablation)
 
     def __call__(self, env, obs: dict, infos: dict) -> dict:
         out = {}
@@ -87,7 +105,18 @@ class TrainedPolicy:
                 else:
                     u = sample_action(dist, torch.randn((1, amap.size),
                                                         generator=self.generator))[0]
-                out[a] = amap.to_env(u.numpy(), self.coins)
+                u = u.numpy()
+                if self.ablation == "trained_full_mtd":
+                    u = u.copy()
+                    u[amap.mtd] = 1.0
+                act = amap.to_env(u, self.coins)
+                if self.ablation == "trained_no_island":
+                    act[-1] = 0.0                       # alpha_iso: never ask to island
+                elif self.ablation == "trained_mtd_only":
+                    keep = act[amap.amplitude].copy()
+                    act[:] = 0.0                        # no battery or tie request, connected
+                    act[amap.amplitude] = keep
+                out[a] = act
         return out
 
 
@@ -117,8 +146,8 @@ def _policy_summary(log: list[dict], env, episodes: int) -> dict:
 
 def _evaluate_policies(env, final_state: dict, names: Sequence[str], episodes: int,
                        seed: int) -> dict[str, dict]:
-    """The policies ``names`` (``trained``, ``trained_sampled`` or a baseline), one after the
-    other, over the same held-out episodes of ``env``: each policy's entry of
+    """The policies ``names`` (``trained``, ``trained_sampled``, an ablation or a baseline),
+    one after the other, over the same held-out episodes of ``env``: each policy's entry of
     :func:`evaluate`. A :meth:`fedrl.agent.vector.VectorCluster.run` function: a policy's
     figures do not depend on what ran in ``env`` before it (every episode starts from
     ``env.reset(seed)``, the islanding statistics are reset), so any split of the policies
@@ -128,6 +157,8 @@ def _evaluate_policies(env, final_state: dict, names: Sequence[str], episodes: i
         if name in ("trained", "trained_sampled"):
             pol = TrainedPolicy.from_final(final_state, deterministic=name == "trained",
                                            seed=seed)
+        elif name in ABLATIONS:
+            pol = TrainedPolicy.from_final(final_state, seed=seed, ablation=name)
         else:
             pol = make_policy(name, seed)
         env.reset_islanding_statistics()
@@ -147,7 +178,8 @@ def evaluate(final_state: dict, *, episodes: int = 10, seed: int = EVAL_SEED,
              workers: int = 1) -> dict:
     """Every policy over the same ``episodes`` held-out episodes (see the module docstring).
 
-    ``trained`` picks the learned variants to run; ``env_overrides`` changes the environment
+    ``trained`` picks the learned variants to run (``trained``, ``trained_sampled`` and the
+    :data:`ABLATIONS`, run in that order); ``env_overrides`` changes the environment
     the run was trained in (a sensitivity study); ``recalibrate`` fits the detector again in that
     environment instead of using the run's calibration (as an operator would for new meters).
     ``workers`` > 1 evaluates that many policies at a time in worker processes (the same
@@ -158,7 +190,11 @@ def evaluate(final_state: dict, *, episodes: int = 10, seed: int = EVAL_SEED,
     env_kwargs = {"preset": cfg.preset, "seed": cfg.seed,
                   "calibration": None if recalibrate else final_state["calibration"],
                   **cfg.env, **(env_overrides or {})}
-    names = [t for t in ("trained", "trained_sampled") if t in trained] + list(baselines)
+    unknown = set(trained) - {"trained", "trained_sampled", *ABLATIONS}
+    if unknown:
+        raise ValueError(f"unknown trained variants {sorted(unknown)}")
+    names = [t for t in ("trained", "trained_sampled", *ABLATIONS) if t in trained] \
+        + list(baselines)
     out = {"episodes": episodes, "seed": seed, "preset": cfg.preset, "mode": cfg.mode,
            "env_overrides": dict(env_overrides or {}), "policies": {}}
     workers = max(1, min(int(workers), len(names)))
