@@ -171,7 +171,9 @@ def plot_evaluation(result: dict, path: str | Path) -> Path:
                              constrained_layout=True)
     for ax, (key, label) in zip(axes, figs):
         vals = [result["policies"][p].get(key, np.nan) for p in pols]
-        ax.bar(range(len(pols)), vals, color=["tab:red" if p == "trained" else "tab:blue"
+        # the deployed policy red, its sampled and ablated variants orange, the baselines blue
+        ax.bar(range(len(pols)), vals, color=["tab:red" if p == "trained" else "tab:orange"
+                                              if p.startswith("trained") else "tab:blue"
                                               for p in pols])
         ax.set_xticks(range(len(pols)), pols, rotation=45, ha="right", fontsize=8)
         ax.set_title(label, fontsize=9)

@@ -72,18 +72,19 @@ def test_the_readme_training_table_is_bench_train_json_rounded_once():
     assert seen == set(README_TRAIN_ROWS.values())
 
 
-def test_the_readme_ablation_table_is_evaluate_ablations_json():
-    """The ablation table's paired differences against max_mtd are those of
-    ``evaluate_ablations.json`` (per seed, rounded once), and its deployed row is the same
-    evaluation as ``bench_train.json``'s (the same runs, bit for bit)."""
+def test_the_readme_ablation_table_and_text_are_evaluate_ablations_json():
+    """The ablation table's paired differences against max_mtd and every figure of the text
+    below it are those of ``evaluate_ablations.json`` (rounded once), and its deployed row is
+    the same evaluation as ``bench_train.json``'s (the same runs, bit for bit)."""
     import json
     data = json.loads((ROOT / "benchmarks" / "results" / "evaluate_ablations.json").read_text())
     evals = [r["evaluation"]["policies"] for r in sorted(data["runs"], key=lambda r: r["seed"])]
     bench = json.loads((ROOT / "benchmarks" / "results" / "bench_train.json").read_text())
     assert np.mean([e["trained"]["mean_reward"] for e in evals]) == pytest.approx(
         bench["ieee30"]["summary"]["trained"]["mean_reward"]["mean"], abs=1e-12)
+    readme = (ROOT / "README.md").read_text()
     seen = set()
-    for line in (ROOT / "README.md").read_text().splitlines():
+    for line in readme.splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if len(cells) != 4 or not cells[0].endswith("`)") or "`trained" not in cells[0]:
             continue
@@ -94,5 +95,40 @@ def test_the_readme_ablation_table_is_evaluate_ablations_json():
               for e in evals]
         assert cells[1] == ", ".join(f"{x:+.3f}" for x in dr) + f" (mean {np.mean(dr):+.3f})"
         assert cells[2] == ", ".join(f"{x:+.3f}" for x in dc)
-        assert cells[3] == f"{100 * np.mean([e[key]['islanded_fraction'] for e in evals]):.1f} %"
+        share = np.mean([e[key]["islanded_fraction"] for e in evals])
+        assert cells[3] == f"{100 * share:.1f} %"
     assert seen == {"trained", "trained_full_mtd", "trained_no_island", "trained_mtd_only"}
+    # the text below the table, whitespace-normalised
+    start = readme.index("Two things hold it level.")
+    text = " ".join(readme[start:readme.index("\n\n", start)].split())
+
+    def f(name: str, key: str) -> np.ndarray:
+        return np.array([e[name][key] for e in evals], float)
+
+    def seq(xs, fmt: str) -> str:
+        xs = [format(x, fmt) for x in xs]
+        return ", ".join(xs[:-1]) + " and " + xs[-1]
+
+    gain = f("trained_full_mtd", "mean_reward") - f("trained", "mean_reward")
+    island = f("trained", "mean_reward") - f("trained_no_island", "mean_reward")
+    levers = f("trained_mtd_only", "mean_reward") - f("trained_no_island", "mean_reward")
+    recall = f("trained_full_mtd", "stealthy_burst_recall") - f("trained",
+                                                                  "stealthy_burst_recall")
+    no_island = f("trained_no_island", "mean_reward") - f("max_mtd", "mean_reward")
+    counts = {k: seq(f("trained", k).astype(int), "d") for k in (
+        "stealthy_bursts_missed", "stealthy_bursts", "stealthy_bursts_missed_islanded")}
+    max_missed = seq(f("max_mtd", "stealthy_bursts_missed").astype(int), "d")
+    for phrase in (f"a mean amplitude of {f('trained', 'mtd_effort').mean():.3f}",
+                   f"gains {gain.mean():.3f} a step ({seq(gain, '+.3f')}: every seed)",
+                   f"and {recall.mean():.3f} of stealthy burst recall",
+                   f"never islanding gains {seq(island, '+.3f')} a step",
+                   f"(mean {no_island.mean():+.3f})",
+                   f"cost {levers.mean():.3f} a step ({seq(levers, '.3f')}",
+                   f"of the {counts['stealthy_bursts_missed']} stealthy bursts",
+                   f"(of {counts['stealthy_bursts']};",
+                   f"max_mtd misses {max_missed})",
+                   f"{counts['stealthy_bursts_missed_islanded']} are bursts during which"):
+        assert phrase in text, phrase
+    assert (gain > 0).all() and (island > 0).all() and (no_island < 0).all()
+    assert (f("trained_no_island", "stealthy_burst_recall")
+            == f("max_mtd", "stealthy_burst_recall")).all()

@@ -275,6 +275,7 @@ def test_a_beta_amplitude_run_trains_and_its_deployed_amplitude_is_the_mode(cali
 
 def test_the_ablations_override_only_their_part_of_the_mean_action(calibration30):
     from fedrl.env import make_env
+    from fedrl.env.policies import make_policy, run_episodes
     from fedrl.train.evaluate import ABLATIONS, TrainedPolicy, evaluate
     tr = _trainer(calibration30, rounds=1)
     tr.train()
@@ -285,27 +286,52 @@ def test_the_ablations_override_only_their_part_of_the_mean_action(calibration30
     acts = {name: TrainedPolicy.from_final(state, seed=5, ablation=name)(env, obs, {})
             for name in ABLATIONS}
     base = TrainedPolicy.from_final(state, seed=5)(env, obs, {})
-    for a, amap in zip(state["agents"], TrainedPolicy.from_final(state).action_maps):
+    maps = TrainedPolicy.from_final(state).action_maps
+    for a, amap in zip(state["agents"], maps):
         sl, hi = amap.amplitude, amap.high[amap.amplitude]
         full = acts["trained_full_mtd"][a]
-        # the same coins: each device at its full set-point in the direction trained drew
-        assert np.array_equal(full[sl], np.sign(base[a][sl]) * hi)
+        # each device at its full set-point, in the direction trained drew with the same coins
+        assert np.array_equal(np.abs(full[sl]), hi) and (full[sl] * base[a][sl] >= 0).all()
         assert np.array_equal(np.delete(full, np.r_[sl]), np.delete(base[a], np.r_[sl]))
         no_island = acts["trained_no_island"][a]
         assert no_island[-1] == 0.0 and np.array_equal(no_island[:-1], base[a][:-1])
         only = acts["trained_mtd_only"][a]
         assert np.array_equal(only[sl], base[a][sl])
         assert not np.delete(only, np.r_[sl]).any()
+    # paired: trained_full_mtd moves the D-FACTS devices exactly as max_mtd does, step by step
+    logs = {name: run_episodes(env, pol, 1, seed=21) for name, pol in (
+        ("full", TrainedPolicy.from_final(state, seed=9, ablation="trained_full_mtd")),
+        ("max", make_policy("max_mtd", 9)),
+        ("no_island", TrainedPolicy.from_final(state, seed=9, ablation="trained_no_island")))}
+    for r_full, r_max, r_ni in zip(logs["full"], logs["max"], logs["no_island"]):
+        for a, amap in zip(state["agents"], maps):
+            sl = amap.amplitude
+            assert np.array_equal(r_full["actions"][a][sl], r_max["actions"][a][sl])
+            assert r_ni["actions"][a][-1] == 0.0
     ev = evaluate(state, episodes=1, baselines=("max_mtd",), trained=ABLATIONS)
     assert list(ev["policies"]) == [*ABLATIONS, "max_mtd"]
-    for name in ("trained_no_island", "trained_mtd_only"):
-        assert ev["policies"][name]["islanded_fraction"] == 0.0
+    for p in ev["policies"].values():
+        per = p["per_mg"].values()
+        for k in ("stealthy_bursts", "stealthy_bursts_missed", "stealthy_bursts_missed_islanded"):
+            assert p[k] == sum(m[k] for m in per)
+        for m in per:
+            assert 0 <= m["stealthy_bursts_missed_islanded"] <= m["stealthy_bursts_missed"] \
+                <= m["stealthy_bursts"]
+            if m["stealthy_bursts"]:
+                assert m["stealthy_burst_recall"] == pytest.approx(
+                    1 - m["stealthy_bursts_missed"] / m["stealthy_bursts"])
+    assert ev["policies"]["max_mtd"]["stealthy_bursts_missed_islanded"] == 0   # never islands
     assert ev["policies"]["trained_full_mtd"]["mtd_effort"] == pytest.approx(
         ev["policies"]["max_mtd"]["mtd_effort"])
     with pytest.raises(ValueError, match="unknown trained variants"):
         evaluate(state, episodes=1, baselines=(), trained=("trained_max",))
+    with pytest.raises(TypeError, match="not a string"):
+        evaluate(state, episodes=1, baselines=(), trained="trained_full_mtd")
     with pytest.raises(ValueError, match="mean action"):
         TrainedPolicy.from_final(state, deterministic=False, ablation="trained_full_mtd")
+    other = {**state, "config": {**state["config"], "mtd_action": "setpoint"}}
+    with pytest.raises(ValueError, match="this run has mtd_action = 'setpoint'"):
+        evaluate(other, episodes=1, baselines=(), trained=ABLATIONS)
 
 
 # ---------------------------------------------------------------------------- the CLI

@@ -260,9 +260,11 @@ def _evaluate(run, episodes: int, seed: int | None, quiet: bool,
         raise InputError(str(exc)) from None
     trained = ("trained", "trained_sampled")
     if ablations:
-        if TrainConfig.from_dict(final["config"]).mtd_action != "amplitude":
-            raise InputError("--ablations needs a run trained with the amplitude action map "
-                             "(mtd_action = 'amplitude', the default)")
+        action = TrainConfig.from_dict(final["config"]).mtd_action
+        if action != "amplitude":
+            raise InputError(f"--ablations needs a run trained with the amplitude action map "
+                             f"(mtd_action = 'amplitude', the default); this run has "
+                             f"mtd_action = {action!r}")
         trained += ABLATIONS
     with tqdm(total=len(trained) + len(BASELINES), desc="evaluating", unit="policy",
               file=sys.stderr, disable=quiet, leave=False) as bar:
@@ -405,11 +407,12 @@ def add_parsers(sub) -> None:
                          "training)")
     ev.add_argument("--plot", metavar="PNG", help="bar charts of the policies side by side")
     ev.add_argument("--ablations", action="store_true",
-                    help="also run the learned mean action taken apart, on the same episodes "
-                         "and D-FACTS directions: trained_full_mtd (every amplitude at 1, "
-                         "the rest as learned), trained_no_island (never asks to island), "
-                         "trained_mtd_only (the learned amplitude, no battery, tie or "
-                         "islanding request): where the defender gains or loses against "
-                         "max_mtd")
+                    help="also evaluate three ablations of the deployed (mean-action) policy "
+                         "on the same episodes and D-FACTS directions, to show where it gains "
+                         "or loses against max_mtd: trained_full_mtd (every D-FACTS amplitude "
+                         "at 1, the rest as learned), trained_no_island (never asks to "
+                         "island), trained_mtd_only (the learned amplitude; no battery, tie or "
+                         "islanding request). Nine policies instead of six; needs a run with "
+                         "mtd_action = amplitude (the default)")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.set_defaults(func=cmd_evaluate)

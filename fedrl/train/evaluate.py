@@ -16,8 +16,12 @@ Ablations (``brfed evaluate --ablations``; :data:`ABLATIONS`) take the learned m
 to show where the defender gains or loses against ``max_mtd``: ``trained_full_mtd`` (every
 D-FACTS amplitude at 1, the battery, tie and islanding entries as learned),
 ``trained_no_island`` (as learned, but never asking to island) and ``trained_mtd_only`` (the
-learned amplitude, nothing else: no battery or tie request, connected). They draw the same
-D-FACTS directions as ``trained`` in the same episodes, so their differences are paired.
+learned amplitude, nothing else: no battery or tie request, connected). They run the same
+episodes and draw the same D-FACTS directions as ``trained`` (``trained_full_mtd`` the very
+set-points of ``max_mtd``), so their differences are paired; the states still diverge in
+closed loop. Every policy also counts its stealthy bursts (``stealthy_bursts``), those it
+missed (``stealthy_bursts_missed``) and those of them during which the microgrid was islanded
+at some step (``stealthy_bursts_missed_islanded``), per MG and summed in ``mean``.
 """
 
 from __future__ import annotations
@@ -129,6 +133,7 @@ def _policy_summary(log: list[dict], env, episodes: int) -> dict:
     pds = {a: env.certified_pd(a, [r["mg"][a]["attack"]["residual_rise"] for r in log
                                    if r["mg"][a]["attack"]["kind"] == "stealthy"])
            for a in agents}
+    missed = {a: _stealthy_bursts(log, a) for a in agents}
     for who in agents + ["mean"]:
         m = s[who]
         ref = [r["mg"][a]["reference_cost"] for r in log
@@ -140,8 +145,27 @@ def _policy_summary(log: list[dict], env, episodes: int) -> dict:
         row["shed_mwh"] = m["shed_mwh"] / episodes
         pd = np.concatenate([pds[a] for a in (agents if who == "mean" else [who])])
         row["certified_pd"] = float(pd.mean()) if pd.size else float("nan")
+        counts = [missed[a] for a in (agents if who == "mean" else [who])]
+        row.update({k: sum(c[k] for c in counts) for k in counts[0]})
         out[who] = row
     return out
+
+
+def _stealthy_bursts(log: list[dict], agent: str) -> dict[str, int]:
+    """``agent``'s stealthy bursts in ``log``, those the detector never flagged, and those of
+    them during which the microgrid was islanded at some step (islanding contains an attack on
+    the tie without detecting it)."""
+    bursts: dict[tuple[int, int], list[bool]] = {}
+    for r in log:
+        x = r["mg"][agent]
+        if x["attack"]["active"] and x["attack"]["kind"] == "stealthy":
+            b = bursts.setdefault((r["episode"], x["attack"]["burst_id"]), [False, False])
+            b[0] = b[0] or bool(x["detector"]["flag"])
+            b[1] = b[1] or bool(x["islanded"])
+    return {"stealthy_bursts": len(bursts),
+            "stealthy_bursts_missed": sum(not caught for caught, _ in bursts.values()),
+            "stealthy_bursts_missed_islanded": sum(not caught and isl
+                                                   for caught, isl in bursts.values())}
 
 
 def _evaluate_policies(env, final_state: dict, names: Sequence[str], episodes: int,
@@ -190,9 +214,15 @@ def evaluate(final_state: dict, *, episodes: int = 10, seed: int = EVAL_SEED,
     env_kwargs = {"preset": cfg.preset, "seed": cfg.seed,
                   "calibration": None if recalibrate else final_state["calibration"],
                   **cfg.env, **(env_overrides or {})}
+    if isinstance(trained, str):
+        raise TypeError("trained must be a tuple of variant names, not a string")
     unknown = set(trained) - {"trained", "trained_sampled", *ABLATIONS}
     if unknown:
         raise ValueError(f"unknown trained variants {sorted(unknown)}")
+    if set(trained) & set(ABLATIONS) and cfg.mtd_action != "amplitude":
+        raise ValueError(f"the ablations need a run trained with the amplitude action map "
+                         f"(mtd_action = 'amplitude'); this run has mtd_action = "
+                         f"{cfg.mtd_action!r}")
     names = [t for t in ("trained", "trained_sampled", *ABLATIONS) if t in trained] \
         + list(baselines)
     out = {"episodes": episodes, "seed": seed, "preset": cfg.preset, "mode": cfg.mode,
