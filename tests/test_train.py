@@ -366,6 +366,15 @@ def _write_run(tmp_path, calibration30, name="r", rounds=2):
     return folder, cfg
 
 
+def test_ablations_of_a_setpoint_run_are_refused_in_one_line(capsys, tmp_path, monkeypatch):
+    (tmp_path / "r").mkdir()
+    cfg = TrainConfig(mtd_action="setpoint").to_dict()
+    monkeypatch.setattr(RunFolder, "load_final", lambda self: {"config": cfg})
+    code, out, err = run(capsys, "evaluate", str(tmp_path / "r"), "--ablations")
+    assert code == 2 and not out and len(err.strip().splitlines()) == 1
+    assert "this run has mtd_action = 'setpoint'" in err
+
+
 def test_resume_refuses_another_configuration_and_a_corrupt_checkpoint(capsys, tmp_path,
                                                                         calibration30):
     folder, _ = _write_run(tmp_path, calibration30)
