@@ -25,14 +25,11 @@ import argparse  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import machine, write  # noqa: E402
 
-VARIANTS = ("trained", "trained_sampled", "trained_full_mtd", "trained_no_island",
-            "trained_mtd_only")
 
-
-def paired(evals: list[dict]) -> dict:
+def paired(evals: list[dict], variants: tuple[str, ...]) -> dict:
     """Each trained variant against ``max_mtd`` on the same episodes, per seed and mean."""
     out = {}
-    for name in VARIANTS:
+    for name in variants:
         rows = {}
         for key in ("mean_reward", "stealthy_burst_recall"):
             diff = [e[name][key] - e["max_mtd"][key] for e in evals]
@@ -61,7 +58,7 @@ def main() -> None:
     from fedrl.cli.train import auto_envs
     from fedrl.studies.runs import RunStore
     from fedrl.train.config import TrainConfig
-    from fedrl.train.evaluate import ABLATIONS, BASELINES
+    from fedrl.train.evaluate import BASELINES, TRAINED_VARIANTS
 
     store = RunStore(args.root, envs=auto_envs(TrainConfig().episodes))
     runs = []
@@ -69,12 +66,13 @@ def main() -> None:
         print(f"{args.preset} seed {seed} ...", flush=True)
         run = store.run(TrainConfig(preset=args.preset, seed=seed, rounds=args.rounds))
         ev = store.evaluation(run, episodes=args.episodes, baselines=BASELINES,
-                              trained=("trained", "trained_sampled", *ABLATIONS))
+                              trained=TRAINED_VARIANTS)
         runs.append({"seed": seed, "run": run.folder.root.name, "evaluation": ev})
     out = {"benchmark": "ablations", "machine": machine(), "preset": args.preset,
            "rounds": args.rounds, "episodes": args.episodes,
            "command": "brfed evaluate RUN --episodes N --ablations (through the study store)",
-           "paired": paired([r["evaluation"]["policies"] for r in runs]), "runs": runs}
+           "paired": paired([r["evaluation"]["policies"] for r in runs], TRAINED_VARIANTS),
+           "runs": runs}
     write(args.json, json_safe(out))       # NaN (a figure with nothing to count) as null
     for name, row in out["paired"].items():
         r, c = row["mean_reward"], row["stealthy_burst_recall"]

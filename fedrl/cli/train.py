@@ -250,22 +250,15 @@ def _evaluate(run, episodes: int, seed: int | None, quiet: bool,
     one per core this process may use)."""
     from tqdm import tqdm
 
-    from fedrl.train.config import TrainConfig
-    from fedrl.train.evaluate import ABLATIONS, BASELINES, EVAL_SEED, evaluate
+    from fedrl.train.evaluate import ABLATIONS, BASELINES, EVAL_SEED, check_variants, evaluate
     from fedrl.train.runfolder import RunFolderError
 
     try:
         final = run.load_final()
-    except RunFolderError as exc:
+        trained = check_variants(final["config"], ("trained", "trained_sampled")
+                                 + (ABLATIONS if ablations else ()))
+    except (RunFolderError, ValueError) as exc:    # ValueError: --ablations of this run
         raise InputError(str(exc)) from None
-    trained = ("trained", "trained_sampled")
-    if ablations:
-        action = TrainConfig.from_dict(final["config"]).mtd_action
-        if action != "amplitude":
-            raise InputError(f"--ablations needs a run trained with the amplitude action map "
-                             f"(mtd_action = 'amplitude', the default); this run has "
-                             f"mtd_action = {action!r}")
-        trained += ABLATIONS
     with tqdm(total=len(trained) + len(BASELINES), desc="evaluating", unit="policy",
               file=sys.stderr, disable=quiet, leave=False) as bar:
         return evaluate(final, episodes=episodes, seed=EVAL_SEED if seed is None else seed,

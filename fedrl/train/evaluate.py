@@ -40,6 +40,24 @@ from fedrl.train.config import TrainConfig
 BASELINES = ("zero", "random", "max_mtd", "eta_rule")
 EVAL_SEED = 1_000_003          # held out: training episodes use seeds drawn from the run seed
 ABLATIONS = ("trained_full_mtd", "trained_no_island", "trained_mtd_only")
+TRAINED_VARIANTS = ("trained", "trained_sampled", *ABLATIONS)     # in the order they run
+
+
+def check_variants(config: dict, trained: Sequence[str]) -> tuple[str, ...]:
+    """``trained`` (learned variants of :data:`TRAINED_VARIANTS`) checked against the run's
+    ``config``, in running order: ValueError for an unknown name or for an ablation of a run
+    without the amplitude action map (the ablations override its amplitude entries)."""
+    if isinstance(trained, str):
+        raise TypeError("trained must be a tuple of variant names, not a string")
+    unknown = set(trained) - set(TRAINED_VARIANTS)
+    if unknown:
+        raise ValueError(f"unknown trained variants {sorted(unknown)}")
+    action = TrainConfig.from_dict(config).mtd_action
+    if set(trained) & set(ABLATIONS) and action != "amplitude":
+        raise ValueError(f"the ablations need a run trained with the amplitude action map "
+                         f"(mtd_action = 'amplitude', the default); this run has "
+                         f"mtd_action = {action!r}")
+    return tuple(t for t in TRAINED_VARIANTS if t in trained)
 
 
 class TrainedPolicy:
@@ -214,17 +232,7 @@ def evaluate(final_state: dict, *, episodes: int = 10, seed: int = EVAL_SEED,
     env_kwargs = {"preset": cfg.preset, "seed": cfg.seed,
                   "calibration": None if recalibrate else final_state["calibration"],
                   **cfg.env, **(env_overrides or {})}
-    if isinstance(trained, str):
-        raise TypeError("trained must be a tuple of variant names, not a string")
-    unknown = set(trained) - {"trained", "trained_sampled", *ABLATIONS}
-    if unknown:
-        raise ValueError(f"unknown trained variants {sorted(unknown)}")
-    if set(trained) & set(ABLATIONS) and cfg.mtd_action != "amplitude":
-        raise ValueError(f"the ablations need a run trained with the amplitude action map "
-                         f"(mtd_action = 'amplitude'); this run has mtd_action = "
-                         f"{cfg.mtd_action!r}")
-    names = [t for t in ("trained", "trained_sampled", *ABLATIONS) if t in trained] \
-        + list(baselines)
+    names = [*check_variants(final_state["config"], trained), *baselines]
     out = {"episodes": episodes, "seed": seed, "preset": cfg.preset, "mode": cfg.mode,
            "env_overrides": dict(env_overrides or {}), "policies": {}}
     workers = max(1, min(int(workers), len(names)))
