@@ -4,6 +4,8 @@ numbers beside ours, a finished run is reused, a run of another configuration is
 from __future__ import annotations
 
 import json
+import os
+import signal
 import time
 
 import numpy as np
@@ -440,6 +442,10 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
     def fake_study(name, store, s, out, *, started=None):
         calls.append(("study", name, s.presets, s.rounds, s.episodes, str(out)))
         if fail["study"] is not None and name == fail["study"][0]:
+            if fail["study"][1] == "SIGTERM":        # `kill PID`: handled as Ctrl-C
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(5)
+                raise AssertionError("SIGTERM was not handled")
             raise fail["study"][1]
         return {"wall_s": 0.0}
 
@@ -480,6 +486,8 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
     (one_set,) = log["sets"]
     (run,) = one_set["invocations"]
     assert run["outcome"] == "finished" and run["to_train"] == 24
+    assert run["pid"] == os.getpid() and run["id"].startswith(run["host"])
+    assert not list((root / "locks").glob("all.json.*.alive"))    # released at the end
     assert one_set["settings"]["byzantine_rounds"] == 20
     phases = [p["phase"] for p in run["phases"]]
     assert phases == (["train ieee30"] if jobs == 2 else []) + \
@@ -492,6 +500,7 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
 
     # each later invocation of the same set is logged after the earlier ones
     cases = [("study", KeyboardInterrupt(), 130, "interrupted in aggregation ieee30"),
+             ("study", "SIGTERM", 130, "interrupted in aggregation ieee30"),
              ("study", parallel.StudyRunError("run X: boom"), 3,
               "failed in aggregation ieee30: run X: boom"),
              ("study", RuntimeError("no probe"), 3,
@@ -499,10 +508,12 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
     if jobs == 2:
         cases.append(("train", parallel.StudyRunError("run Y: bust"), 3,
                       "failed in the ieee30 training runs: run Y: bust"))
+    before = signal.getsignal(signal.SIGTERM)
     for n, (where, exc, code, outcome) in enumerate(cases):
         fail.update(study=None, train=None)
         fail[where] = ("aggregation", exc) if where == "study" else exc
         assert main(args) == code
+        assert signal.getsignal(signal.SIGTERM) == before          # restored after the command
         err = capsys.readouterr().err
         assert outcome.split(": ")[0].split(" in ")[1] in err
         assert "the same command resumes" in err

@@ -5,7 +5,8 @@
 Every sub-command prints a readable report, or with ``--json`` one JSON object on stdout whose
 keys are a stable contract (documented in the README). Exit codes: 0 success, 2 bad input
 (message on stderr), 3 the computation failed (an infeasible OPF, for instance; with
-``--json`` the object then has ``"status"`` and ``"error"``), 130 interrupted.
+``--json`` the object then has ``"status"`` and ``"error"``), 130 interrupted (Ctrl-C, or
+SIGTERM, which is handled alike).
 
 Heavy modules are imported inside the sub-command that needs them, so ``brfed pf`` does not
 pay for torch. This is the only package that parses arguments or prints.
@@ -78,6 +79,27 @@ def _one_line_warnings(command: str) -> Iterator[None]:
         warnings.showwarning = saved
 
 
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c() -> Iterator[None]:
+    """SIGTERM (``kill PID``, a batch scheduler's stop, a container's shutdown) handled as
+    Ctrl-C inside the block: a training run checkpoints and a study logs how it ended, then the
+    command exits 130, instead of dying mid-write. Main thread only; restored afterwards."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame) -> None:
+        raise KeyboardInterrupt
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _reported(exc: Exception) -> bool:
     """Is ``exc`` one of the typed errors whose message is for the user (bad input, a case or
     network that cannot be used)? The libraries' error modules are looked up only if loaded:
@@ -111,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
         command = f"brfed {args.command}"
         try:
-            with _one_line_warnings(command):
+            with _one_line_warnings(command), _sigterm_as_ctrl_c():
                 return args.func(args)
         except Exception as exc:
             if not _reported(exc):

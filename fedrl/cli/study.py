@@ -241,9 +241,32 @@ def cmd_full_set(args: argparse.Namespace) -> int:
 def _run_full_set(args: argparse.Namespace, s, store, parts: list, runs: list,
                   missing: list) -> int:
     """The set itself: per preset (its runs and transfers first with --jobs), each study,
-    then the synthetic Byzantine study; ROOT/all.json logs every part as it ends."""
-    from datetime import datetime, timezone
+    then the synthetic Byzantine study; ROOT/all.json logs every part as it ends
+    (:class:`fedrl.studies.ledger.SetLedger`)."""
+    from fedrl.studies.ledger import SetLedger
 
+    bar, progress = _progress_bar(sum(c.rounds for c in missing), "study all", args.quiet)
+    store.notify = lambda msg: bar.write(f"brfed study: {msg}", file=sys.stderr)
+    settings = {"presets": list(s.presets), "seeds": s.seeds, "rounds": s.rounds,
+                "episodes": s.episodes, "transfer_rounds": s.transfer_rounds,
+                "transfer_init": s.transfer_init, "byzantine_rounds": args.byzantine_rounds,
+                "byzantine_episodes": args.byzantine_episodes, "env": s.env or {}}
+    # one log per set of settings: a resumed set adds its invocation to its earlier ones
+    ledger = SetLedger(store, settings, jobs=args.jobs, envs=store.envs, runs=len(runs),
+                       to_train=len(missing))
+
+    def progress_and_beat(what: str, n: int) -> None:
+        progress(what, n)
+        ledger.beat()
+
+    store.progress = progress_and_beat
+    with ledger:
+        return _full_set_parts(args, s, store, parts, runs, missing, bar, ledger)
+
+
+def _full_set_parts(args: argparse.Namespace, s, store, parts: list, runs: list,
+                    missing: list, bar, ledger) -> int:
+    """:func:`_run_full_set`'s parts in order, each logged in ``ledger`` as it ends."""
     from fedrl.studies import byzantine_study, plot_byzantine
     from fedrl.studies.full import probed_of, runs_of
     from fedrl.studies.paper import run_study, transfers
@@ -251,49 +274,8 @@ def _run_full_set(args: argparse.Namespace, s, store, parts: list, runs: list,
     from fedrl.train.runfolder import atomic_write_text
 
     root = args.root
-    bar, progress = _progress_bar(sum(c.rounds for c in missing), "study all", args.quiet)
-    store.progress = progress
-    store.notify = lambda msg: bar.write(f"brfed study: {msg}", file=sys.stderr)
-    ledger_path = Path(root) / "all.json"
-    started = time.perf_counter()
-    settings = {"presets": list(s.presets), "seeds": s.seeds, "rounds": s.rounds,
-                "episodes": s.episodes, "transfer_rounds": s.transfer_rounds,
-                "transfer_init": s.transfer_init, "byzantine_rounds": args.byzantine_rounds,
-                "byzantine_episodes": args.byzantine_episodes, "env": s.env or {}}
-    # one log per set of settings: a resumed set adds its invocation to its earlier ones
-    ledger: dict = {"sets": []}
-    try:
-        earlier = json.loads(ledger_path.read_text())
-        if isinstance(earlier, dict) and isinstance(earlier.get("sets"), list):
-            ledger = earlier
-        elif isinstance(earlier, dict) and "invocations" in earlier:   # one set's log (fccc73a)
-            ledger = {"sets": [earlier]}
-    except (OSError, ValueError):
-        pass
-    mine = next((x for x in ledger["sets"] if isinstance(x, dict)
-                 and x.get("settings") == settings), None)
-    if mine is None:
-        mine = {"settings": settings, "invocations": []}
-        ledger["sets"].append(mine)
-    mine.setdefault("invocations", [])
-    this = {"started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "jobs": args.jobs, "envs": store.envs, "runs": len(runs), "to_train": len(missing),
-            "phases": [], "wall_s": 0.0, "outcome": "running"}
-    mine["invocations"].append(this)
-
-    def save(outcome: str | None = None) -> None:
-        this["wall_s"] = round(time.perf_counter() - started, 1)
-        if outcome is not None:
-            this["outcome"] = outcome
-        mine["wall_s_total"] = round(sum(i.get("wall_s", 0.0) for i in mine["invocations"]), 1)
-        atomic_write_text(ledger_path, json.dumps(ledger, indent=2) + "\n")
-
-    def record(phase: str, t0: float, folder: str | None = None) -> None:
-        this["phases"].append({"phase": phase, "folder": folder,
-                               "wall_s": round(time.perf_counter() - t0, 1)})
-        save()
-
-    save()                                   # the invocation is on record from its start
+    record, save, ledger_path = ledger.record, ledger.save, ledger.path
+    progress = store.progress
     current = "the first study"
     try:
         for preset in s.presets:
@@ -344,12 +326,12 @@ def _run_full_set(args: argparse.Namespace, s, store, parts: list, runs: list,
         bar.close()
     save("finished")
     if args.json:
-        print(json.dumps(this))
+        print(json.dumps(ledger.entry))
         return EXIT_OK
-    studies = sum(not ph["phase"].startswith("train ") for ph in this["phases"])
-    print(f"brfed study all: {studies} studies in {_hours(this['wall_s'])} ({len(missing)} "
-          f"runs trained, {len(runs) - len(missing)} reused); {ledger_path}:")
-    for ph in this["phases"]:
+    studies = sum(not ph["phase"].startswith("train ") for ph in ledger.entry["phases"])
+    print(f"brfed study all: {studies} studies in {_hours(ledger.entry['wall_s'])} "
+          f"({len(missing)} runs trained, {len(runs) - len(missing)} reused); {ledger_path}:")
+    for ph in ledger.entry["phases"]:
         print(f"  {ph['phase']:<28} {_hours(ph['wall_s']):>8}  {ph['folder'] or ''}")
     return EXIT_OK
 
