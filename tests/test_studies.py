@@ -299,6 +299,24 @@ def test_runs_trained_side_by_side_in_worker_processes_equal_the_serial_ones(sto
         train_runs(store, [bad], jobs=2)
 
 
+def test_a_killed_worker_is_named_with_its_signal(store):
+    """A worker killed from outside (SIGKILL, the OOM killer) sends nothing back: the error
+    names the run and the signal, not an empty EOFError."""
+    import multiprocessing as mp
+    from dataclasses import replace
+
+    from fedrl.studies.parallel import StudyRunError, train_runs
+
+    def kill_it(message: str) -> None:
+        for proc in mp.active_children():
+            if proc.name.startswith("brfed-study-"):
+                os.kill(proc.pid, signal.SIGKILL)
+    cfg = replace(TINY, rounds=2).config("ieee30", 0, mode="local")
+    with pytest.raises(StudyRunError, match=f"{store.folder(cfg).root.name}: the worker was "
+                                            "killed by SIGKILL"):
+        train_runs(store, [cfg], jobs=2, notify=kill_it)
+
+
 def test_the_tornado_names_each_level_at_its_bar_s_outer_end(tmp_path):
     """Labels sit at the bars' ends, never on the base line over both bars: one per level on
     opposite sides, one combined at the far end when both lie on one side, one for a factor

@@ -105,6 +105,16 @@ def train_transfers(store: RunStore, transfers: list[tuple[TrainConfig, int, int
     return _pool(store, tasks, jobs=jobs, progress=progress, notify=notify, context=context)
 
 
+def _died(exitcode: int | None) -> str:
+    """How a worker that sent nothing back ended (a negative exit code is a signal's)."""
+    if exitcode is not None and exitcode < 0:
+        try:
+            return f"the worker was killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            pass
+    return f"the worker died (exit code {exitcode})"
+
+
 def _pool(store: RunStore, tasks: dict[str, Task], *, jobs: int, progress: Progress | None,
           notify: Notify | None, context: str) -> list[str]:
     """Do ``tasks`` (name -> task) at most ``jobs`` at a time; the names of those done."""
@@ -136,8 +146,10 @@ def _pool(store: RunStore, tasks: dict[str, Task], *, jobs: int, progress: Progr
         proc, conn, _ = active[name]
         proc.join()
         report(name)
-        status, message = conn.recv() if conn.poll() else (
-            "error", f"the worker died (exit code {proc.exitcode})")
+        try:
+            status, message = conn.recv() if conn.poll() else ("error", _died(proc.exitcode))
+        except EOFError:                     # the pipe closed with nothing in it: killed
+            status, message = "error", _died(proc.exitcode)
         conn.close()
         del active[name]
         if status == "ok":
