@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -34,10 +35,12 @@ def _log(root) -> list[dict]:
     return one_set["invocations"]
 
 
-def _child(root) -> subprocess.Popen:
+def _child(root, children: list) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, "-c", CHILD, str(root)], stdout=subprocess.PIPE,
                             text=True)
-    assert proc.stdout.readline().strip() == "on record"
+    children.append(proc)
+    ready, _, _ = select.select([proc.stdout], [], [], 120)
+    assert ready and proc.stdout.readline().strip() == "on record"
     return proc
 
 
@@ -45,8 +48,9 @@ def _child(root) -> subprocess.Popen:
 def test_a_killed_invocation_is_marked_and_a_live_one_is_not(tmp_path):
     """SIGKILL leaves no chance to write an outcome: the next writer sees the dead process's
     lock free and marks its entry; a live process's entry stays running."""
-    dead, live = _child(tmp_path), _child(tmp_path)
+    children = []
     try:
+        dead, live = _child(tmp_path, children), _child(tmp_path, children)
         dead.send_signal(signal.SIGKILL)
         dead.wait(timeout=30)
         with SetLedger(RunStore(tmp_path), SETTINGS, jobs=1) as mine:
@@ -59,8 +63,9 @@ def test_a_killed_invocation_is_marked_and_a_live_one_is_not(tmp_path):
                         ).exists()
             mine.save("finished")
     finally:
-        live.kill()
-        live.wait(timeout=30)
+        for proc in children:
+            proc.kill()
+            proc.wait(timeout=30)
     assert [x["outcome"] for x in _log(tmp_path)][2] == "finished"
 
 
@@ -101,14 +106,45 @@ def test_beat_rewrites_the_entry_at_most_once_a_minute(tmp_path, monkeypatch):
         assert entry["wall_s"] >= 0.2 and entry["outcome"] == "running"
 
 
-def test_an_unreadable_log_is_kept_aside_not_lost(tmp_path):
-    (tmp_path / "all.json").write_text("{ half a log")
+@pytest.mark.parametrize("damaged", [b"{ half a log", b"\xff\xfe not UTF-8",
+                                     b'{"sets": [{"invocations": {}}]}', b'[1, 2]'])
+def test_an_unreadable_log_is_kept_aside_not_lost(tmp_path, damaged):
+    (tmp_path / "all.json").write_bytes(damaged)
     messages = []
     with SetLedger(RunStore(tmp_path, notify=messages.append), SETTINGS, jobs=1):
         pass
     (aside,) = tmp_path.glob("all.json.unreadable-*")
-    assert aside.read_text() == "{ half a log"
-    assert len(_log(tmp_path)) == 1 and "could not be read" in messages[0]
+    assert aside.read_bytes() == damaged
+    assert len(_log(tmp_path)) == 1 and "not a log this version can read" in messages[0]
+
+
+def test_an_entry_is_matched_by_what_reads_back(tmp_path):
+    """Settings with tuples (lists once written) and a header that names an ``id`` still
+    find this invocation's set and entry: one set, one entry, however many writes."""
+    store = RunStore(tmp_path)
+    with SetLedger(store, {"presets": ("ieee30",)}, jobs=1, id="not mine") as mine:
+        mine.record("train ieee30", time.perf_counter())
+        mine.save("finished")
+    (entry,) = _log(tmp_path)
+    assert entry["id"] == mine.id and entry["outcome"] == "finished"
+
+
+def test_a_log_that_cannot_be_written_does_not_stop_the_work(tmp_path, monkeypatch):
+    """beat() during training: a full disk is reported and the rounds go on; entering fails
+    loudly and leaves no liveness lock behind."""
+    messages = []
+    store = RunStore(tmp_path, notify=messages.append)
+
+    def disk_full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+    with SetLedger(store, SETTINGS, jobs=1) as mine:
+        monkeypatch.setattr(ledger_module, "atomic_write_text", disk_full)
+        monkeypatch.setattr(ledger_module, "BEAT_S", 0.0)
+        mine.beat()
+        assert "No space left on device" in messages[-1]
+    with pytest.raises(OSError, match="No space"), SetLedger(store, SETTINGS, jobs=1):
+        pass
+    assert not list((tmp_path / "locks").glob("all.json.*.alive"))
 
 
 def test_older_entries_without_an_id_are_left_alone(tmp_path):

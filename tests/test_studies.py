@@ -449,6 +449,7 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
     a failure (a run's or any other, in a study or in the training) end with their exit codes
     and the log of the parts that finished."""
     import fedrl.studies as studies
+    import fedrl.studies.ledger as ledger_module
     import fedrl.studies.paper as paper
     import fedrl.studies.parallel as parallel
     from fedrl.cli import main
@@ -469,6 +470,13 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
 
     def fake_train(store, configs, *, jobs, probed=frozenset(), progress=None, notify=None):
         calls.append(("train", len(configs), frozenset(probed)))
+        # the rounds' progress refreshes the log (every time here: BEAT_S is 0)
+        time.sleep(0.15)
+        progress("round", 1)
+        (entry,) = [x for s in json.loads((root / "all.json").read_text())["sets"]
+                    for x in s["invocations"] if x.get("pid") == os.getpid()
+                    and x["outcome"] == "running"]
+        assert entry["wall_s"] >= 0.1
         if fail["train"] is not None:
             raise fail["train"]
         return []
@@ -477,6 +485,7 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
         calls.append(("transfers", transfers, settings.transfer_rounds, settings.rounds))
         return []
 
+    monkeypatch.setattr(ledger_module, "BEAT_S", 0.0)
     real_synthetic = studies.byzantine_study
     monkeypatch.setattr(studies, "byzantine_study", lambda: real_synthetic(dim=20, seeds=2))
     monkeypatch.setattr(paper, "run_study", fake_study)
@@ -518,7 +527,7 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
 
     # each later invocation of the same set is logged after the earlier ones
     cases = [("study", KeyboardInterrupt(), 130, "interrupted in aggregation ieee30"),
-             ("study", "SIGTERM", 130, "interrupted in aggregation ieee30"),
+             ("study", "SIGTERM", 143, "interrupted in aggregation ieee30"),
              ("study", parallel.StudyRunError("run X: boom"), 3,
               "failed in aggregation ieee30: run X: boom"),
              ("study", RuntimeError("no probe"), 3,
@@ -526,12 +535,14 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
     if jobs == 2:
         cases.append(("train", parallel.StudyRunError("run Y: bust"), 3,
                       "failed in the ieee30 training runs: run Y: bust"))
-    before = signal.getsignal(signal.SIGTERM)
+    def unhandled(signum, frame):        # reached only if the command did not handle it
+        raise AssertionError("SIGTERM reached the test's own handler")
+    before = signal.signal(signal.SIGTERM, unhandled)
     for n, (where, exc, code, outcome) in enumerate(cases):
         fail.update(study=None, train=None)
         fail[where] = ("aggregation", exc) if where == "study" else exc
         assert main(args) == code
-        assert signal.getsignal(signal.SIGTERM) == before          # restored after the command
+        assert signal.getsignal(signal.SIGTERM) == unhandled       # restored after the command
         err = capsys.readouterr().err
         assert outcome.split(": ")[0].split(" in ")[1] in err
         assert "the same command resumes" in err
@@ -543,6 +554,7 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
             assert [p["phase"] for p in last["phases"]][-1] == "detection ieee30"
         else:
             assert last["phases"] == []
+    signal.signal(signal.SIGTERM, before)
     # another set (other settings) gets a log of its own beside the first
     fail.update(study=None, train=None)
     assert main(args + ["--byzantine-rounds", "5"]) == 0

@@ -62,7 +62,8 @@ def _sigint_ignored():
 
 
 def _worker(conn, env_kwargs: dict) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
+    signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle,
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)    # and so is SIGTERM to the whole group
     try:
         from threadpoolctl import threadpool_limits
         threadpool_limits(1)

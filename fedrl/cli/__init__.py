@@ -5,8 +5,9 @@
 Every sub-command prints a readable report, or with ``--json`` one JSON object on stdout whose
 keys are a stable contract (documented in the README). Exit codes: 0 success, 2 bad input
 (message on stderr), 3 the computation failed (an infeasible OPF, for instance; with
-``--json`` the object then has ``"status"`` and ``"error"``), 130 interrupted (Ctrl-C, or
-SIGTERM, which is handled alike).
+``--json`` the object then has ``"status"`` and ``"error"``), 130 interrupted (Ctrl-C), 143
+terminated (SIGTERM, handled as Ctrl-C is: a run keeps its last finished round, a study logs
+how it ended), 141 stdout closed early.
 
 Heavy modules are imported inside the sub-command that needs them, so ``brfed pf`` does not
 pay for torch. This is the only package that parses arguments or prints.
@@ -19,7 +20,7 @@ import contextlib
 import sys
 from collections.abc import Iterator, Sequence
 
-from fedrl.cli.common import EXIT_INPUT, EXIT_INTERRUPTED, InputError, Parser
+from fedrl.cli.common import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_TERMINATED, InputError, Parser
 
 # a write to a closed pipe (``brfed pf case118 | head -1``): 128 + SIGPIPE, as a C tool's
 EXIT_BROKEN_PIPE = 141
@@ -80,10 +81,11 @@ def _one_line_warnings(command: str) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _sigterm_as_ctrl_c() -> Iterator[None]:
+def _sigterm_as_ctrl_c(seen: dict) -> Iterator[None]:
     """SIGTERM (``kill PID``, a batch scheduler's stop, a container's shutdown) handled as
-    Ctrl-C inside the block: a training run checkpoints and a study logs how it ended, then the
-    command exits 130, instead of dying mid-write. Main thread only; restored afterwards."""
+    Ctrl-C inside the block, so that a training run keeps its last finished round and a study
+    logs how it ended instead of dying mid-write; ``seen["term"]`` tells the caller it came.
+    Main thread only; the previous handler is restored afterwards."""
     import signal
     import threading
 
@@ -92,12 +94,14 @@ def _sigterm_as_ctrl_c() -> Iterator[None]:
         return
 
     def stop(signum, frame) -> None:
+        seen["term"] = True
         raise KeyboardInterrupt
     previous = signal.signal(signal.SIGTERM, stop)
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if previous is not None:             # None: a handler installed outside Python
+            signal.signal(signal.SIGTERM, previous)
 
 
 def _reported(exc: Exception) -> bool:
@@ -128,21 +132,24 @@ def _quiet_broken_pipe() -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse ``argv`` and run the command; returns the exit code (see the module docstring)."""
     command = "brfed"
+    seen = {"term": False}
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
         command = f"brfed {args.command}"
         try:
-            with _one_line_warnings(command), _sigterm_as_ctrl_c():
-                return args.func(args)
+            with _one_line_warnings(command), _sigterm_as_ctrl_c(seen):
+                code = args.func(args)
+            # a command that handled the interrupt itself says 130; SIGTERM's code is 143
+            return EXIT_TERMINATED if seen["term"] and code == EXIT_INTERRUPTED else code
         except Exception as exc:
             if not _reported(exc):
                 raise
             print(f"{command}: error: {exc}", file=sys.stderr)
             return EXIT_INPUT
     except KeyboardInterrupt:
-        print(f"{command}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        print(f"{command}: {'terminated' if seen['term'] else 'interrupted'}", file=sys.stderr)
+        return EXIT_TERMINATED if seen["term"] else EXIT_INTERRUPTED
     except BrokenPipeError:
         return _quiet_broken_pipe()
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import NoReturn
 
 EXIT_OK, EXIT_INPUT, EXIT_FAILED, EXIT_INTERRUPTED = 0, 2, 3, 130
+EXIT_TERMINATED = 143                        # 128 + SIGTERM, as a C tool killed by it
 
 
 class InputError(Exception):

@@ -261,12 +261,13 @@ def _run_full_set(args: argparse.Namespace, s, store, parts: list, runs: list,
 
     store.progress = progress_and_beat
     with ledger:
-        return _full_set_parts(args, s, store, parts, runs, missing, bar, ledger)
+        return _full_set_parts(args, s, store, parts, bar, ledger, progress_and_beat)
 
 
-def _full_set_parts(args: argparse.Namespace, s, store, parts: list, runs: list,
-                    missing: list, bar, ledger) -> int:
-    """:func:`_run_full_set`'s parts in order, each logged in ``ledger`` as it ends."""
+def _full_set_parts(args: argparse.Namespace, s, store, parts: list, bar, ledger,
+                    progress) -> int:
+    """:func:`_run_full_set`'s parts in order, each logged in ``ledger`` as it ends;
+    ``progress`` advances ``bar`` and refreshes the ledger as rounds finish."""
     from fedrl.studies import byzantine_study, plot_byzantine
     from fedrl.studies.full import probed_of, runs_of
     from fedrl.studies.paper import run_study, transfers
@@ -274,8 +275,6 @@ def _full_set_parts(args: argparse.Namespace, s, store, parts: list, runs: list,
     from fedrl.train.runfolder import atomic_write_text
 
     root = args.root
-    record, save, ledger_path = ledger.record, ledger.save, ledger.path
-    progress = store.progress
     current = "the first study"
     try:
         for preset in s.presets:
@@ -292,13 +291,13 @@ def _full_set_parts(args: argparse.Namespace, s, store, parts: list, runs: list,
                     train_transfers(store, transfers("fl-vs-local", store, fl[0].settings),
                                     fl[0].settings, jobs=args.jobs, progress=progress,
                                     notify=store.notify)
-                record(f"train {preset}", t0)
+                ledger.record(f"train {preset}", t0)
             for part in here:
                 current = part.name
                 t0 = time.perf_counter()
                 out = os.path.join(root, preset)
                 run_study(part.study, store, part.settings, out, started=t0)
-                record(part.name, t0, os.path.join(out, part.study))
+                ledger.record(part.name, t0, os.path.join(out, part.study))
                 bar.write(f"brfed study all: {part.name} done, "
                           f"{os.path.join(out, part.study)}", file=sys.stderr)
         current = "the synthetic Byzantine study"
@@ -308,29 +307,31 @@ def _full_set_parts(args: argparse.Namespace, s, store, parts: list, runs: list,
         synthetic = byzantine_study()
         synthetic["plot"] = str(plot_byzantine(synthetic, folder / "result.png"))
         atomic_write_text(folder / "result.json", json.dumps(json_safe(synthetic), indent=2))
-        record("byzantine synthetic", t0, str(folder))
+        ledger.record("byzantine synthetic", t0, str(folder))
+        current = "the log's last write"
+        ledger.save("finished")
     except KeyboardInterrupt:
         bar.close()
-        save(f"interrupted in {current}")
+        ledger.save(f"interrupted in {current}")
         print(f"brfed study all: interrupted in {current}; finished rounds are checkpointed "
               f"under {root}/runs and the same command resumes", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:     # a run or a study failed: log it, keep what finished
         bar.close()
         why = str(exc) if isinstance(exc, StudyRunError) else f"{type(exc).__name__}: {exc}"
-        save(f"failed in {current}: {why}")
+        ledger.save(f"failed in {current}: {why}")
         print(f"brfed study all: {current} failed: {why}; the finished runs are kept and the "
-              f"same command resumes (log in {ledger_path})", file=sys.stderr)
+              f"same command resumes (log in {ledger.path})", file=sys.stderr)
         return EXIT_FAILED
     finally:
         bar.close()
-    save("finished")
     if args.json:
         print(json.dumps(ledger.entry))
         return EXIT_OK
     studies = sum(not ph["phase"].startswith("train ") for ph in ledger.entry["phases"])
+    n_runs, n_trained = ledger.entry["runs"], ledger.entry["to_train"]
     print(f"brfed study all: {studies} studies in {_hours(ledger.entry['wall_s'])} "
-          f"({len(missing)} runs trained, {len(runs) - len(missing)} reused); {ledger_path}:")
+          f"({n_trained} runs trained, {n_runs - n_trained} reused); {ledger.path}:")
     for ph in ledger.entry["phases"]:
         print(f"  {ph['phase']:<28} {_hours(ph['wall_s']):>8}  {ph['folder'] or ''}")
     return EXIT_OK

@@ -47,8 +47,19 @@ class Task:
     settings: Settings | None = None
 
 
+def _stop_once(signum, frame) -> None:
+    """A worker's SIGTERM or SIGINT: end the task as Ctrl-C would, once (the parent's own
+    SIGTERM that follows a Ctrl-C of the whole group must not cut the report short)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise KeyboardInterrupt
+
+
 def _worker(root: str, envs: int, task: Task, conn) -> None:
     """Do one task in this process and send back how it ended."""
+    signal.signal(signal.SIGTERM, _stop_once)
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:   # ignored in a background job
+        signal.signal(signal.SIGINT, _stop_once)
     try:
         from fedrl.studies.paper import AggregationProbe, _transfer
 
@@ -148,7 +159,7 @@ def _pool(store: RunStore, tasks: dict[str, Task], *, jobs: int, progress: Progr
         report(name)
         try:
             status, message = conn.recv() if conn.poll() else ("error", _died(proc.exitcode))
-        except EOFError:                     # the pipe closed with nothing in it: killed
+        except (EOFError, OSError):          # the pipe closed with nothing (whole) in it
             status, message = "error", _died(proc.exitcode)
         conn.close()
         del active[name]
@@ -158,6 +169,8 @@ def _pool(store: RunStore, tasks: dict[str, Task], *, jobs: int, progress: Progr
                 progress("transfer", 1)
         elif status == "error":
             failures.append(f"{name}: {message}")
+        elif status == "interrupted":            # a signal sent to the worker alone
+            failures.append(f"{name}: the worker was interrupted (SIGINT or SIGTERM)")
 
     def start(name: str) -> None:
         parent, child = ctx.Pipe(duplex=False)
@@ -185,7 +198,7 @@ def _pool(store: RunStore, tasks: dict[str, Task], *, jobs: int, progress: Progr
         for proc, _, _ in active.values():
             if proc.is_alive():
                 with contextlib.suppress(ProcessLookupError):      # it ended meanwhile
-                    os.kill(proc.pid, signal.SIGINT)
+                    os.kill(proc.pid, signal.SIGTERM)   # SIGINT may be ignored (nohup &)
         for proc, conn, _ in active.values():
             proc.join()
             conn.close()
