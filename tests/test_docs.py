@@ -118,6 +118,10 @@ def test_the_readme_ablation_table_and_text_are_evaluate_ablations_json():
     counts = {k: seq(f("trained", k).astype(int), "d") for k in (
         "stealthy_bursts_missed", "stealthy_bursts", "stealthy_bursts_missed_islanded")}
     max_missed = seq(f("max_mtd", "stealthy_bursts_missed").astype(int), "d")
+    not_islanded = (f("trained", "stealthy_bursts_missed")
+                    - f("trained", "stealthy_bursts_missed_islanded")).astype(int)
+    outside = seq(not_islanded, "d")
+    assert (not_islanded == f("max_mtd", "stealthy_bursts_missed")).all()
     for phrase in (f"a mean amplitude of {f('trained', 'mtd_effort').mean():.3f}",
                    f"gains {gain.mean():.3f} a step ({seq(gain, '+.3f')}: every seed)",
                    f"and {recall.mean():.3f} of stealthy burst recall",
@@ -127,7 +131,8 @@ def test_the_readme_ablation_table_and_text_are_evaluate_ablations_json():
                    f"of the {counts['stealthy_bursts_missed']} stealthy bursts",
                    f"(of {counts['stealthy_bursts']};",
                    f"max_mtd misses {max_missed})",
-                   f"{counts['stealthy_bursts_missed_islanded']} are bursts during which"):
+                   f"{counts['stealthy_bursts_missed_islanded']} are bursts during which",
+                   f"outside islanding it misses {outside}, exactly as many as max_mtd"):
         assert phrase in text, phrase
     assert (gain > 0).all() and (island > 0).all() and (no_island < 0).all()
     assert (f("trained_no_island", "stealthy_burst_recall")
