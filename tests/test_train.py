@@ -18,6 +18,7 @@ import torch
 from conftest import fresh_python
 
 from fedrl.cli import main
+from fedrl.cli.common import InputError
 from fedrl.privacy import cumulative_epsilon
 from fedrl.train.config import ConfigError, TrainConfig
 from fedrl.train.loop import Trainer
@@ -475,3 +476,25 @@ def test_a_run_folder_records_versions_without_importing_them():
               "      v['torch'].split('+')[0] == __import__('torch').__version__.split('+')[0])\n")
     proc = fresh_python(script)
     assert proc.stdout.split() == ["False", "False", "0", "True", "True"], proc.stdout
+
+
+def test_a_config_file_keeps_the_worker_default_unless_it_sets_envs(tmp_path, monkeypatch):
+    """``--config`` with other options leaves ``envs`` to the machine (2 workers on 2 cores for
+    an even episode count), as without a file; a file or the option that sets it wins."""
+    import fedrl.cli.train as cli_train
+    from fedrl.cli import build_parser
+
+    monkeypatch.setattr(cli_train.os, "cpu_count", lambda: 2)
+    parse = build_parser().parse_args
+    other, pinned = tmp_path / "other.json", tmp_path / "pinned.toml"
+    other.write_text('{"mtd_dist": "beta"}')
+    pinned.write_text("envs = 1\n")
+    cfg, _ = cli_train._config(parse(["train", "--config", str(other)]))
+    assert cfg.envs == 2 and cfg.mtd_dist == "beta"
+    assert cli_train._config(parse(["train", "--config", str(pinned)]))[0].envs == 1
+    assert cli_train._config(parse(["train", "--config", str(other), "--envs", "1"]))[0].envs == 1
+    assert cli_train._config(parse(["train"]))[0].envs == 2
+    listed = tmp_path / "list.json"
+    listed.write_text("[1, 2]")
+    with pytest.raises(InputError, match="a table of training options"):
+        cli_train._config(parse(["train", "--config", str(listed)]))

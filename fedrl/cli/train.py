@@ -34,7 +34,10 @@ def _config(args: argparse.Namespace):
     if given.get("byz_attack") == "sign":
         given["byz_attack"] = "sign_flip"
     try:
-        base = TrainConfig.load(args.config).to_dict() if args.config else {}
+        base = TrainConfig.read_fields(args.config) if args.config else {}
+        if not isinstance(base, dict):
+            raise ConfigError(f"--config {args.config}: a table of training options is "
+                              f"needed, got {type(base).__name__}")
         cfg = TrainConfig.from_dict({**base, **given})
     except ConfigError as exc:
         raise InputError(str(exc)) from None
@@ -44,7 +47,7 @@ def _config(args: argparse.Namespace):
         if option in given and cfg.byzantine == 0:
             raise InputError(f"--{option.replace('_', '-')} needs --byzantine K (K >= 1 "
                              "Byzantine clients); without it no client attacks")
-    if "envs" not in given and not args.config:
+    if "envs" not in given and "envs" not in base:     # a --config file may set it, or not
         cfg.envs = auto_envs(cfg.episodes)
     return cfg, given
 

@@ -158,6 +158,12 @@ class TrainConfig:
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:
         """From a run folder's ``config.json`` or a TOML/JSON file of these fields."""
+        return cls.from_dict(cls.read_fields(path))
+
+    @staticmethod
+    def read_fields(path: str | Path) -> dict:
+        """The fields a run folder's ``config.json`` or a TOML/JSON file sets, as written
+        (what it leaves out takes the default in :meth:`from_dict`)."""
         p = Path(path)
         text = p.read_text()
         if p.suffix == ".toml":
@@ -165,7 +171,7 @@ class TrainConfig:
             data = tomllib.loads(text)
         else:
             data = json.loads(text)
-        return cls.from_dict(data.get("train", data))
+        return data.get("train", data) if isinstance(data, dict) else data
 
     def key(self) -> str:
         """A hash of everything that changes the result (not ``envs`` or ``torch_threads``,
