@@ -35,9 +35,9 @@ def _config(args: argparse.Namespace):
         given["byz_attack"] = "sign_flip"
     try:
         base = TrainConfig.read_fields(args.config) if args.config else {}
-        if not isinstance(base, dict):
-            raise ConfigError(f"--config {args.config}: a table of training options is "
-                              f"needed, got {type(base).__name__}")
+    except (OSError, ValueError) as exc:         # ConfigError included: not a table
+        raise InputError(f"--config {args.config}: {exc}") from None
+    try:
         cfg = TrainConfig.from_dict({**base, **given})
     except ConfigError as exc:
         raise InputError(str(exc)) from None

@@ -171,7 +171,11 @@ class TrainConfig:
             data = tomllib.loads(text)
         else:
             data = json.loads(text)
-        return data.get("train", data) if isinstance(data, dict) else data
+        table = data.get("train", data) if isinstance(data, dict) else data
+        if not isinstance(table, dict):
+            raise ConfigError(f"a table of training options is needed, got "
+                              f"{type(table).__name__}")
+        return table
 
     def key(self) -> str:
         """A hash of everything that changes the result (not ``envs`` or ``torch_threads``,
