@@ -308,8 +308,6 @@ def _full_set_parts(args: argparse.Namespace, s, store, parts: list, bar, ledger
         synthetic["plot"] = str(plot_byzantine(synthetic, folder / "result.png"))
         atomic_write_text(folder / "result.json", json.dumps(json_safe(synthetic), indent=2))
         ledger.record("byzantine synthetic", t0, str(folder))
-        current = "the log's last write"
-        ledger.save("finished")
     except KeyboardInterrupt:
         bar.close()
         ledger.save(f"interrupted in {current}")
@@ -323,6 +321,8 @@ def _full_set_parts(args: argparse.Namespace, s, store, parts: list, bar, ledger
         print(f"brfed study all: {current} failed: {why}; the finished runs are kept and the "
               f"same command resumes (log in {ledger.path})", file=sys.stderr)
         return EXIT_FAILED
+    else:       # outside the handlers: a Ctrl-C held back by this write cannot unwrite it
+        ledger.save("finished")
     finally:
         bar.close()
     if args.json:

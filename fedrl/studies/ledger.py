@@ -35,7 +35,7 @@ from collections.abc import Iterator
 from datetime import datetime, timezone
 from pathlib import Path
 
-from fedrl.studies.runs import RunStore
+from fedrl.studies.runs import RunStore, exclusive
 from fedrl.train.runfolder import atomic_write_text
 
 BEAT_S = 60.0                                # a running entry is rewritten at most this often
@@ -116,22 +116,15 @@ class SetLedger:
                       "outcome": "running"}
         self._t0 = time.perf_counter()
         self._saved = self._t0
-        self._alive = None                   # the open file holding the liveness lock
+        self._alive = None                   # holds the liveness lock while entered
 
     def _lock_of(self, run_id: str) -> Path:
         return self.store.root / "locks" / f"all.json.{run_id}.alive"
 
     def __enter__(self) -> SetLedger:
+        self._alive = contextlib.ExitStack()
+        self._alive.enter_context(exclusive(self._lock_of(self.id)))
         try:
-            import fcntl
-        except ImportError:                  # pragma: no cover - not on POSIX
-            fcntl = None
-        lock = self._lock_of(self.id)
-        lock.parent.mkdir(parents=True, exist_ok=True)
-        self._alive = open(lock, "a")
-        try:
-            if fcntl is not None:
-                fcntl.flock(self._alive, fcntl.LOCK_EX)
             self.save()
         except BaseException:
             self.__exit__()
@@ -140,7 +133,7 @@ class SetLedger:
 
     def __exit__(self, *exc) -> None:
         if self._alive is not None:
-            self._alive.close()              # closing releases the flock
+            self._alive.close()              # releases the flock
             self._alive = None
             with contextlib.suppress(OSError):
                 self._lock_of(self.id).unlink(missing_ok=True)
