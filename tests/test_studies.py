@@ -557,9 +557,14 @@ def test_study_all_runs_the_studies_in_order_and_logs_each_part(tmp_path, monkey
     signal.signal(signal.SIGTERM, before)
     # another set (other settings) gets a log of its own beside the first
     fail.update(study=None, train=None)
-    assert main(args + ["--byzantine-rounds", "5"]) == 0
+    capsys.readouterr()
+    assert main(args + ["--byzantine-rounds", "5", "--json"]) == 0
     sets = json.loads((root / "all.json").read_text())["sets"]
     assert [len(x["invocations"]) for x in sets] == [len(cases) + 1, 1]
+    # --json prints the invocation's log entry, and nothing else, on stdout
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == sets[1]["invocations"][0] and printed["outcome"] == "finished"
+    assert {"id", "started", "wall_s", "phases", "runs", "to_train"} <= set(printed)
     # a log in the first release's one-set layout is kept as a set of its own
     old = {"settings": {"presets": ["ieee30"], "jobs": 2}, "invocations": [{"wall_s": 5.0}]}
     (root / "all.json").write_text(json.dumps(old))
