@@ -10,6 +10,12 @@ warm-up inside ``reset``), ``--repeat`` timed blocks of ``--steps`` steps with r
 ``steps_per_s_cpu`` the same on this process's CPU time, ``block_steps_per_s`` the median and
 quartiles over the blocks (never the best block), and ``ms_per_step`` the mean CPU time per step of
 each stage (``opf``, ``ac_check``, ``estimation``, ``detector``, ``other``) over all blocks.
+``solver_call_ms_per_step`` is the part of ``opf`` spent in the compiled problem's solve call
+(the data update, the solver library's solve and the unpacking of its answer; the problem's own
+clock, wall time, which on the pinned core of an idle machine is CPU time): the floor no change
+outside the solver's numerics can remove. Against the targets of the step rate (``TARGETS``,
+CPU steps/s), ``other_budget_ms`` is what the rest of a step may then cost to meet them, beside
+``other_ms`` (CPU time per step less the solver call).
 
 No peer: no other library provides this environment, and an earlier "pandapower env" figure
 here was never run (a bound computed from one ``runpp``); the per-stage peers are in
@@ -28,6 +34,30 @@ from _common import quiet, write
 from harness import Contender, interleave, machine
 
 from fedrl.env import STAGES, make_env
+from gridopt.opf.compiled import CompiledProblem
+
+# the step rates asked of the environment (cluster steps per CPU-second, random actions)
+TARGETS = {"ieee30": 200.0, "ieee118": 110.0}
+
+
+class SolverClock:
+    """The time every compiled-problem solve call takes (its own clock), summed while active."""
+
+    def __init__(self) -> None:
+        self.total = 0.0
+        self.active = False
+        inner = CompiledProblem.solve
+        clock = self
+
+        def solve(problem: CompiledProblem):
+            out = inner(problem)
+            if clock.active:
+                clock.total += out.solve_time
+            return out
+        CompiledProblem.solve = solve
+
+
+SOLVER_CLOCK = SolverClock()
 
 
 class Runner:
@@ -57,8 +87,12 @@ class Runner:
 
     def block(self, _x) -> None:
         self.env.timings = dict.fromkeys(STAGES, 0.0)
-        self.run_steps(self.steps)
-        self.blocks.append(dict(self.env.timings))
+        SOLVER_CLOCK.total, SOLVER_CLOCK.active = 0.0, True
+        try:
+            self.run_steps(self.steps)
+        finally:
+            SOLVER_CLOCK.active = False
+        self.blocks.append({**self.env.timings, "solver_call": SOLVER_CLOCK.total})
 
 
 def summarise(r: Runner, c: dict, warmup: int) -> dict:
@@ -68,12 +102,21 @@ def summarise(r: Runner, c: dict, warmup: int) -> dict:
     n = r.steps * len(timed)
     rates = r.steps / wall
     q25, med, q75 = np.percentile(rates, [25, 50, 75])
-    return {"steps_per_block": r.steps, "blocks": len(timed), "steps_timed": n,
+    solver_ms = 1e3 * sum(b["solver_call"] for b in timed) / n
+    cpu_ms = 1e3 * cpu.sum() / n
+    out = {"steps_per_block": r.steps, "blocks": len(timed), "steps_timed": n,
             "steps_per_s": float(n / wall.sum()), "steps_per_s_cpu": float(n / cpu.sum()),
             "block_steps_per_s": {"median": float(med), "q25": float(q25), "q75": float(q75)},
             "block_steps_per_s_cpu_median": float(np.median(r.steps / cpu)),
             "ms_per_step": {k: 1e3 * sum(b[k] for b in timed) / n for k in STAGES},
+            "solver_call_ms_per_step": solver_ms, "other_ms": cpu_ms - solver_ms,
             "calibration_s": r.calibration_s, "n_microgrids": len(r.env.possible_agents)}
+    target = TARGETS.get(r.env.config.preset)
+    if target is not None and r.policy is None:
+        out.update(target_steps_per_s_cpu=target,
+                   meets_target=bool(out["steps_per_s_cpu"] >= target),
+                   other_budget_ms=1e3 / target - solver_ms)
+    return out
 
 
 def main() -> None:
