@@ -214,16 +214,25 @@ def test_environment_workers_leave_ctrl_c_to_the_trainer_and_close_mid_rollout(c
     from pathlib import Path
 
     from fedrl.agent.rollout import collect_episodes
-    tr = _trainer(calibration30, episodes=2, envs=2)
-    procs = list(tr.vec._procs)
-    for proc in procs:
-        status = Path(f"/proc/{proc.pid}/status").read_text()
-        ignored = int(next(line for line in status.splitlines()
-                           if line.startswith("SigIgn:")).split()[1], 16)
-        assert ignored & (1 << (signal.SIGINT - 1)), "a worker would print a traceback"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # ours untouched
-    tr.vec.start(collect_episodes, tr.rollout_args(0))   # a round's rollouts in flight
-    tr.close()                                           # their answers are still to come
+    # Python's own Ctrl-C handler, whatever the test runner inherited (a runner started in the
+    # background of a shell without job control inherits SIGINT ignored, which would make the
+    # workers' check below pass for the wrong reason)
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        tr = _trainer(calibration30, episodes=2, envs=2)
+        procs = list(tr.vec._procs)
+        try:
+            for proc in procs:
+                status = Path(f"/proc/{proc.pid}/status").read_text()
+                ignored = int(next(line for line in status.splitlines()
+                                   if line.startswith("SigIgn:")).split()[1], 16)
+                assert ignored & (1 << (signal.SIGINT - 1)), "a worker would print a traceback"
+            assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # untouched
+            tr.vec.start(collect_episodes, tr.rollout_args(0))  # a round's rollouts in flight
+        finally:
+            tr.close()                                 # their answers are still to come
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     for proc in procs:
         proc.join(timeout=10)
         assert proc.exitcode == 0
