@@ -11,11 +11,10 @@ warm-up inside ``reset``), ``--repeat`` timed blocks of ``--steps`` steps with r
 quartiles over the blocks (never the best block), and ``ms_per_step`` the mean CPU time per step of
 each stage (``opf``, ``ac_check``, ``estimation``, ``detector``, ``other``) over all blocks.
 ``solver_call_ms_per_step`` is the part of ``opf`` spent in the compiled problem's solve call
-(the data update, the solver library's solve and the unpacking of its answer; the problem's own
-clock, wall time, which on the pinned core of an idle machine is CPU time): the floor no change
-outside the solver's numerics can remove. Against the targets of the step rate (``TARGETS``,
-CPU steps/s), ``other_budget_ms`` is what the rest of a step may then cost to meet them, beside
-``other_ms`` (CPU time per step less the solver call).
+(the data update, the solver library's solve and the unpacking of its answer; CPU time, as the
+stages): the floor no change outside the solver's numerics can remove. Against the targets of
+the step rate (``TARGETS``, CPU steps/s), ``other_budget_ms`` is what the rest of a step may
+then cost to meet them, beside ``other_ms`` (CPU time per step less the solver call).
 
 No peer: no other library provides this environment, and an earlier "pandapower env" figure
 here was never run (a bound computed from one ``runpp``); the per-stage peers are in
@@ -41,19 +40,25 @@ TARGETS = {"ieee30": 200.0, "ieee118": 110.0}
 
 
 class SolverClock:
-    """The time every compiled-problem solve call takes (its own clock), summed while active."""
+    """CPU time spent inside compiled-problem solve calls, summed while ``active``: the same
+    clock as the stages and the rates, so ``other_ms`` subtracts like from like."""
 
     def __init__(self) -> None:
         self.total = 0.0
         self.active = False
+
+    def install(self) -> None:
+        """Wrap ``CompiledProblem.solve`` (the env's OPF calls it every step) once."""
         inner = CompiledProblem.solve
-        clock = self
 
         def solve(problem: CompiledProblem):
-            out = inner(problem)
-            if clock.active:
-                clock.total += out.solve_time
-            return out
+            if not self.active:
+                return inner(problem)
+            t0 = time.process_time()
+            try:
+                return inner(problem)
+            finally:
+                self.total += time.process_time() - t0
         CompiledProblem.solve = solve
 
 
@@ -136,6 +141,7 @@ def main() -> None:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     import fedrl.env.core as core
     core._clock = time.process_time          # stage split in CPU time, as the rates' targets
+    SOLVER_CLOCK.install()
     runners = {p: Runner(p, args.steps, args.seed, args.policy) for p in args.presets.split(",")}
     names = list(runners)
     warmup = 1
